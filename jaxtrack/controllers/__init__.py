@@ -1,0 +1,1 @@
+"""Controllers: one file per family, each a pure ``init``/``step`` pair over small pytrees."""

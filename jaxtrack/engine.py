@@ -1,0 +1,214 @@
+"""The closed-loop engine: plant ∘ sensors ∘ controller as one pure ``init``/``step`` component, rolled out with
+``lax.scan`` and batched with ``vmap`` outside.
+
+Components (each written for one vehicle; parameters and state are separate pytrees passed explicitly)::
+
+    plant.step(params, state, control, dt)                 -> (state, output)
+    plant.zero_output(params, state)                       -> output          (before the first step)
+    sensors.init(params, plant_state, key)                 -> state
+    sensors.step(params, state, plant_state, output, t, key) -> (state, measurement)
+    controller.init(params, measurement)                   -> state
+    controller.step(params, state, measurement, t)         -> (state, control, info)
+
+Evaluation order of one loop step k (time t_k = k T, T = ``control_period``):
+
+1. ``key_k = fold_in(tick_key, k)`` with ``(init_key, tick_key) = split(rollout_key)``: every random draw of
+   tick k comes from it (the sensors' per-rollout biases come from ``init_key``);
+2. sensors sample the plant state at t_k and the plant output averaged over [t_{k−1}, t_k)
+   (so the accelerometer has a one-period delay; at k = 0 the output is ``zero_output``);
+3. the controller computes the control u_k from that measurement, with no further delay;
+4. the plant takes ``substeps`` fixed sub-steps of T / substeps with u_k held (zero-order hold); its outputs are
+   averaged over the sub-steps;
+5. the record of tick k holds t_k, the plant state at t_k, the measurement, u_k, the averaged output and the
+   controller's diagnostic ``info``.
+
+Multi-rate sensors (the 60 fps camera in a 3 ms loop) keep their own frame counters in the sensor state inside the
+scan. The step is wrapped in ``jax.checkpoint`` (``remat=True``) so that reverse-mode memory grows with the number
+of control steps times the loop state, not with every intermediate of the sub-steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxtrack.errors import ParameterError
+
+
+class LoopParams(NamedTuple):
+    """Parameters of a closed loop: one pytree per component."""
+
+    plant: Any
+    sensors: Any
+    controller: Any
+
+
+class LoopState(NamedTuple):
+    """State of a closed loop between ticks.
+
+    Fields: plant, sensors, controller (component states); plant_output (output averaged over the last period);
+    tick () int32 index of the next control step; key: the rollout's tick key base (never split in place: tick
+    keys are ``fold_in(key, tick)``).
+    """
+
+    plant: Any
+    sensors: Any
+    controller: Any
+    plant_output: Any
+    tick: jax.Array
+    key: jax.Array
+
+
+class Record(NamedTuple):
+    """What one control tick records (stacked along a leading time axis by :func:`rollout`)."""
+
+    time: jax.Array
+    plant: Any
+    measurement: Any
+    control: Any
+    output: Any
+    info: Any
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoop:
+    """Plant, sensors and controller composed into one component with ``init`` and ``step``.
+
+    Attributes (static, hashable):
+      plant, sensors, controller: component objects (see the module docstring).
+      control_period: T [s], the controller's sample time (paper 1: 3 ms).
+      substeps: plant sub-steps per control period (>= 1).
+    """
+
+    plant: Any
+    sensors: Any
+    controller: Any
+    control_period: float
+    substeps: int
+
+    def __post_init__(self):
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ParameterError(f"substeps: must be an integer >= 1, got {self.substeps!r}")
+        if not (np.isfinite(self.control_period) and self.control_period > 0):
+            raise ParameterError(f"control_period: must be > 0 s, got {self.control_period!r}")
+
+    def init(self, params: LoopParams, plant_state, key) -> LoopState:
+        """Initial loop state from the initial plant state and the rollout key."""
+        init_key, tick_key_base = jax.random.split(key)
+        sensor_state = self.sensors.init(params.sensors, plant_state, init_key)
+        zero_output = self.plant.zero_output(params.plant, plant_state)
+        # The controller is initialised from the tick-0 measurement; the same key is used again at tick 0, so the
+        # controller's first measurement equals the one it was initialised with.
+        _, measurement = self.sensors.step(
+            params.sensors, sensor_state, plant_state, zero_output, jnp.zeros((), plant_state_dtype(plant_state)),
+            jax.random.fold_in(tick_key_base, 0),
+        )
+        controller_state = self.controller.init(params.controller, measurement)
+        return LoopState(
+            plant_state, sensor_state, controller_state, zero_output, jnp.zeros((), jnp.int32), tick_key_base
+        )
+
+    def step(self, params: LoopParams, state: LoopState) -> tuple[LoopState, Record]:
+        """One control period (evaluation order in the module docstring)."""
+        dtype = plant_state_dtype(state.plant)
+        time = state.tick.astype(dtype) * jnp.asarray(self.control_period, dtype)
+        tick_key = jax.random.fold_in(state.key, state.tick)
+        sensor_state, measurement = self.sensors.step(
+            params.sensors, state.sensors, state.plant, state.plant_output, time, tick_key
+        )
+        controller_state, control, info = self.controller.step(params.controller, state.controller, measurement, time)
+        dt = jnp.asarray(self.control_period / self.substeps, dtype)
+
+        def substep(plant_state, _):
+            return self.plant.step(params.plant, plant_state, control, dt)
+
+        plant_state, outputs = jax.lax.scan(substep, state.plant, None, length=self.substeps)
+        output = jax.tree.map(lambda x: jnp.mean(x, axis=0), outputs)
+        record = Record(time, state.plant, measurement, control, output, info)
+        new_state = LoopState(plant_state, sensor_state, controller_state, output, state.tick + 1, state.key)
+        return new_state, record
+
+
+def plant_state_dtype(plant_state):
+    """Floating dtype of a plant state (of its first leaf)."""
+    return jax.tree.leaves(plant_state)[0].dtype
+
+
+def rollout(loop: ClosedLoop, params: LoopParams, plant_state, key, num_steps: int, remat: bool = True):
+    """Run one vehicle's closed loop for ``num_steps`` control periods.
+
+    Args:
+      loop: the :class:`ClosedLoop` (static).
+      params: :class:`LoopParams` for one vehicle.
+      plant_state: initial plant state.
+      key: the rollout's PRNG key; the rollout is a pure function of (params, plant_state, key).
+      num_steps: number of control steps (static).
+      remat: wrap the step in ``jax.checkpoint`` (reverse-mode memory per step = the loop state).
+
+    Returns:
+      (final :class:`LoopState`, :class:`Record` with a leading time axis of length ``num_steps``).
+    """
+    step = loop.step
+    if remat:
+        step = jax.checkpoint(step)
+
+    def body(state, _):
+        return step(params, state)
+
+    return jax.lax.scan(body, loop.init(params, plant_state, key), None, length=num_steps)
+
+
+rollout_jit = jax.jit(rollout, static_argnames=("loop", "num_steps", "remat"))
+
+
+def batch_rollout(
+    loop: ClosedLoop,
+    params: LoopParams,
+    plant_state,
+    keys,
+    num_steps: int,
+    *,
+    params_axes: Any = 0,
+    state_axes: Any = 0,
+    remat: bool = True,
+):
+    """``vmap`` of :func:`rollout` over a batch: ``keys`` (B, ...) always; any leaf of ``params`` / ``plant_state``
+    batched according to ``params_axes`` / ``state_axes`` (``in_axes`` pytrees: 0 for batched, None for shared).
+    Jit it from outside (see :func:`batch_rollout_jit`)."""
+    fn = functools.partial(rollout, loop, num_steps=num_steps, remat=remat)
+    return jax.vmap(fn, in_axes=(params_axes, state_axes, 0))(params, plant_state, keys)
+
+
+batch_rollout_jit = jax.jit(
+    batch_rollout, static_argnames=("loop", "num_steps", "params_axes", "state_axes", "remat")
+)
+
+
+def batch_mesh() -> Mesh:
+    """A 1-D mesh named ``"batch"`` over all local devices (CPU cores exposed as host devices, or GPUs)."""
+    return Mesh(np.asarray(jax.local_devices()), ("batch",))
+
+
+def shard_batch(tree, mesh: Mesh | None = None):
+    """Place every leaf of ``tree`` with its leading (batch) axis split over the mesh's ``"batch"`` axis.
+
+    The batch size must be a multiple of the device count; under ``jit`` the vmapped rollout then runs
+    data-parallel with no communication. Leaves without a leading batch axis must not be passed.
+    """
+    mesh = mesh or batch_mesh()
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    count = mesh.devices.size
+
+    def place(leaf):
+        leaf = jnp.asarray(leaf)
+        if leaf.ndim == 0 or leaf.shape[0] % count:
+            raise ParameterError(f"batch of {leaf.shape[:1]} cannot be split over {count} devices")
+        return jax.device_put(leaf, sharding)
+
+    return jax.tree.map(place, tree)

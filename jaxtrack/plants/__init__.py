@@ -1,0 +1,1 @@
+"""Vehicle plants: one vehicle per function, continuous dynamics plus a fixed-step discrete stepper."""

@@ -1,0 +1,452 @@
+"""Planar tracked vehicle with crawler slip (paper 1, Section II, eqs. 1–9).
+
+Frames and signs
+----------------
+World frame Σ_w (X_w, Y_w), vehicle frame Σ_v with X_v forward and Y_v to the left, yaw φ counter-clockwise.
+Body velocities (v_x, v_y, φ̇) are expressed in Σ_v. The paper's eq. (2) defines the lateral slip velocity with the
+opposite sign (positive to the right); we keep the right-handed convention, v_y = −ẋ sin φ + ẏ cos φ.
+Index 0 is the right crawler (i = r), index 1 the left (i = l).
+
+Dynamics (continuous, :func:`state_derivative`)
+-----------------------------------------------
+    ẋ = v_x cos φ − v_y sin φ,  ẏ = v_x sin φ + v_y cos φ                    (eqs. 1–2)
+    v_g,i = v_x ± (W/2) φ̇                  ground speed of crawler i         (eqs. 3–4)
+    λ_i  = (v_i − v_g,i) / max(|v_i|, |v_g,i|, ε), clipped to [−1, 1]        (slip ratio, regularised)
+    F_i  = N_i μ f(λ_i L / K)              driving force                      (eq. 8, :func:`track_traction`)
+    m (v̇_x − v_y φ̇) = Σ_i (F_i − R_i)                                       (eq. 5)
+    m (v̇_y + v_x φ̇) = F_y                                                   (eq. 6)
+    J_v φ̈ = (W/2)[(F_r − R_r) − (F_l − R_l)] + M_z                           (eq. 7)
+    (J_m / R²) v̇_i = τ_i / R − F_i                                           (eq. 9)
+    θ̇_i = v_i / R                           sprocket angle (for the encoders)
+
+Eqs. (5)–(7) of the paper omit the velocity-product (Coriolis) terms m v_y φ̇ and m v_x φ̇ of Newton's law in a
+rotating frame; they are kept here, because without them a vehicle cannot drive a circle (eq. 28 of the paper uses
+exactly that centripetal term).
+
+Slip ratio. λ = (v − v_g)/v is singular at v = 0 and changes meaning on reversal. The denominator max(|v|, |v_g|, ε)
+(Wong's driving/skidding definitions joined, with the floor ε = ``slip_velocity_floor``) keeps |λ| ≤ 1 when both
+speeds have the same sign; when they have opposite signs the track slides fully and λ is clipped to ±1. With this
+choice λ is C¹ across λ = 0 and non-decreasing in the crawler speed, so the implicit crawler residual below is
+strictly increasing and its root unique.
+
+Skid steering (lateral force F_y and turning-resistance moment M_z). Wong's simple kinetic model
+(Theory of Ground Vehicles, ch. 7): the lateral resistance is distributed uniformly along both contact patches,
+q = μ_t m g / L per unit length, and acts against the local lateral sliding velocity v_y + φ̇ ξ at the longitudinal
+position ξ ∈ [−L/2, L/2]; the Coulomb sign is regularised as tanh(·/v_s) with v_s = ``sliding_velocity_scale`` so
+that gradients exist:
+
+    F_y = −q ∫ tanh((v_y + φ̇ ξ)/v_s) dξ,   M_z = −q ∫ ξ tanh((v_y + φ̇ ξ)/v_s) dξ,
+
+evaluated by Gauss–Legendre quadrature (``LATERAL_QUADRATURE_NODES`` nodes). As v_s → 0 and v_y = 0 this gives
+M_z = −μ_t m g L/4 sign(φ̇), Wong's turning-resistance moment. Motion resistance R_i = f_r N_i tanh(v_g,i / v_s).
+Normal loads N_i = m g / 2 (flat ground, centre of gravity on the centreline). Motor torques are saturated at
+± ``torque_limit`` before they act.
+
+Integrator (:func:`step`)
+-------------------------
+The crawler mode is very stiff: the equivalent mass J_m/R² ≈ 1.24 g meets a traction stiffness of order
+N μ L/(2K) per unit slip, i.e. up to N μ L/(2Kε) ≈ 10⁴ N s/m at rest. Explicit schemes chatter unless h ≲ 1e-6 s.
+One step of length h is
+
+1. crawler speeds, backward Euler with the ground speeds frozen at the start of the step:
+   J_c (v⁺ − v)/h = τ/R − F(v⁺, v_g). The residual is strictly increasing in v⁺ and |F| ≤ N μ, so its unique
+   root lies in v + h(τ/R ∓ N μ)/J_c; it is found by a bracketed, safeguarded Newton iteration and differentiated
+   by the implicit-function theorem (``jax.lax.custom_root``), not through the iterations;
+2. body velocities (v_x, v_y, φ̇), linearly implicit (Rosenbrock–)Euler with the new crawler speeds:
+   ν⁺ = ν + h (I − h ∂a/∂ν)⁻¹ a(ν), which is stable for the stiff traction and lateral-friction modes;
+3. pose with the new velocities at the mid-step heading; sprocket angles with the new crawler speeds.
+
+The scheme is first order; ``tests/test_tracked_plant.py`` shows its convergence against SciPy's Radau on
+:func:`state_derivative` and that halving the sub-step changes a closed-loop trajectory by far less than 1 mm.
+
+Values the paper does not give (Table 2 gives m, W, J_m, R): J_v = m (L² + W²)/12 for a uniform plate of the
+contact footprint; L = 0.25 m (REFERENCE §1: 0.2–0.3 m for a ~5 kg robot); torque limit 1.0 N m at the sprocket
+(F_mt ≤ 20 N per crawler, above the traction limit N μ ≈ 16 N on concrete, so traction, not the motor, limits);
+surface coefficients μ, K, μ_t, f_r from :data:`jaxtrack.terrain.SURFACES`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxtrack.errors import ParameterError
+from jaxtrack.terrain import track_traction
+
+LATERAL_QUADRATURE_NODES = 8
+CRAWLER_SOLVER_ITERATIONS = 16
+_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(LATERAL_QUADRATURE_NODES)
+
+
+class TrackedParams(NamedTuple):
+    """Physical parameters of one tracked vehicle (SI units). Any leaf may carry a batch axis under ``vmap``.
+
+    Fields (defaults in :func:`default_params`):
+      mass: m [kg], Table 2: 5.3.
+      tread: W [m], distance between crawler centrelines, Table 2: 0.24.
+      sprocket_radius: R [m], Table 2: 0.05.
+      motor_inertia: J_m [kg m²], motor-shaft conversion inertia, Table 2: 3.1e-6.
+      yaw_inertia: J_v [kg m²], not in the paper: m (L² + W²)/12.
+      contact_length: L [m], not in the paper: 0.25.
+      friction: μ [-], eq. (8).
+      shear_modulus: K [m], eq. (8).
+      lateral_friction: μ_t [-], skid-steering lateral resistance coefficient.
+      rolling_resistance: f_r [-], motion resistance / normal load.
+      torque_limit: [N m], saturation of each sprocket torque.
+      gravity: g [m/s²].
+      slip_velocity_floor: ε [m/s], floor of the slip-ratio denominator.
+      sliding_velocity_scale: v_s [m/s], tanh regularisation of Coulomb signs.
+    """
+
+    mass: jax.Array
+    tread: jax.Array
+    sprocket_radius: jax.Array
+    motor_inertia: jax.Array
+    yaw_inertia: jax.Array
+    contact_length: jax.Array
+    friction: jax.Array
+    shear_modulus: jax.Array
+    lateral_friction: jax.Array
+    rolling_resistance: jax.Array
+    torque_limit: jax.Array
+    gravity: jax.Array
+    slip_velocity_floor: jax.Array
+    sliding_velocity_scale: jax.Array
+
+
+class TrackedState(NamedTuple):
+    """State of one tracked vehicle.
+
+    Fields:
+      pose: (3,) [m, m, rad] (x, y, φ) in the world frame.
+      body_velocity: (3,) [m/s, m/s, rad/s] (v_x, v_y, φ̇) in the vehicle frame (v_y positive to the left).
+      crawler_speed: (2,) [m/s] (v_r, v_l), crawler belt speeds R θ̇_i.
+      sprocket_angle: (2,) [rad] (θ_r, θ_l).
+    """
+
+    pose: jax.Array
+    body_velocity: jax.Array
+    crawler_speed: jax.Array
+    sprocket_angle: jax.Array
+
+
+class TrackedOutput(NamedTuple):
+    """Per-step quantities the sensors and metrics read (vehicle frame).
+
+    Fields:
+      specific_force: (2,) [m/s²] (a_x, a_y) = (v̇_x − v_y φ̇, v̇_y + v_x φ̇), what an accelerometer at the centre reads.
+      driving_force: (2,) [N] F_dr,i of eq. (8).
+      motor_force: (2,) [N] F_mt,i = τ_i / R after saturation.
+      slip_ratio: (2,) [-] λ_i.
+      lateral_force: () [N] F_y.
+    """
+
+    specific_force: jax.Array
+    driving_force: jax.Array
+    motor_force: jax.Array
+    slip_ratio: jax.Array
+    lateral_force: jax.Array
+
+
+def default_params(surface_name: str = "concrete", dtype=jnp.float32, **overrides) -> TrackedParams:
+    """Table 2 values plus the documented choices, on the named surface preset; ``overrides`` replace fields."""
+    from jaxtrack.terrain import surface
+
+    ground = surface(surface_name)
+    mass, tread, contact_length = 5.3, 0.24, 0.25
+    values = dict(
+        mass=mass,
+        tread=tread,
+        sprocket_radius=0.05,
+        motor_inertia=3.1e-6,
+        yaw_inertia=mass * (contact_length**2 + tread**2) / 12.0,
+        contact_length=contact_length,
+        friction=ground.friction,
+        shear_modulus=ground.shear_modulus,
+        lateral_friction=ground.lateral_friction,
+        rolling_resistance=ground.rolling_resistance,
+        torque_limit=1.0,
+        gravity=9.81,
+        slip_velocity_floor=0.01,
+        sliding_velocity_scale=0.01,
+    )
+    unknown = set(overrides) - set(values)
+    if unknown:
+        raise ParameterError(f"unknown tracked-vehicle parameter(s): {', '.join(sorted(unknown))}")
+    values.update(overrides)
+    return TrackedParams(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
+
+
+# (lower, upper, inclusive-lower) physical ranges, checked by validate_params on concrete values.
+PARAM_RANGES: dict[str, tuple[float, float]] = {
+    "mass": (1e-3, 1e5),
+    "tread": (1e-3, 10.0),
+    "sprocket_radius": (1e-4, 2.0),
+    "motor_inertia": (1e-12, 10.0),
+    "yaw_inertia": (1e-9, 1e6),
+    "contact_length": (1e-3, 10.0),
+    "friction": (0.0, 3.0),
+    "shear_modulus": (1e-5, 1.0),
+    "lateral_friction": (0.0, 3.0),
+    "rolling_resistance": (0.0, 1.0),
+    "torque_limit": (1e-6, 1e5),
+    "gravity": (0.0, 100.0),
+    "slip_velocity_floor": (1e-6, 1.0),
+    "sliding_velocity_scale": (1e-6, 1.0),
+}
+
+
+def validate_params(params: TrackedParams, prefix: str = "vehicle") -> TrackedParams:
+    """Check every field is finite and inside :data:`PARAM_RANGES`; raise a one-line :class:`ParameterError`.
+
+    Works on concrete values (call it outside ``jit``); batched leaves are checked elementwise.
+    """
+    if not isinstance(params, TrackedParams):
+        raise ParameterError(f"{prefix}: expected TrackedParams, got {type(params).__name__}")
+    for name, (low, high) in PARAM_RANGES.items():
+        value = np.asarray(getattr(params, name), dtype=np.float64)
+        if not np.all(np.isfinite(value)):
+            raise ParameterError(f"{prefix}.{name}: must be finite, got {value.ravel()[:4].tolist()}")
+        if np.any(value < low) or np.any(value > high):
+            bad = value[(value < low) | (value > high)].ravel()[0]
+            raise ParameterError(f"{prefix}.{name}: {bad:g} is outside the allowed range [{low:g}, {high:g}]")
+    return params
+
+
+def validate_state(state: TrackedState, prefix: str = "initial") -> TrackedState:
+    """Check the shapes (3, 3, 2, 2 trailing) and finiteness of a state; raise a one-line :class:`ParameterError`."""
+    expected = {"pose": 3, "body_velocity": 3, "crawler_speed": 2, "sprocket_angle": 2}
+    for name, size in expected.items():
+        value = np.asarray(getattr(state, name))
+        if value.ndim < 1 or value.shape[-1] != size:
+            raise ParameterError(f"{prefix}.{name}: expected shape (..., {size}), got {value.shape}")
+        if not np.all(np.isfinite(value)):
+            raise ParameterError(f"{prefix}.{name}: must be finite")
+    return state
+
+
+def rest_state(pose=(0.0, 0.0, 0.0), dtype=jnp.float32) -> TrackedState:
+    """Vehicle at rest at ``pose`` (3,) [m, m, rad]."""
+    zeros2 = jnp.zeros(2, dtype)
+    return TrackedState(jnp.asarray(pose, dtype), jnp.zeros(3, dtype), zeros2, zeros2)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Forces
+
+
+def crawler_ground_speed(params: TrackedParams, body_velocity):
+    """(2,) [m/s] ground speeds v_x ± (W/2) φ̇ of the right and left crawler (eqs. 3–4)."""
+    half = 0.5 * params.tread
+    return jnp.stack([body_velocity[0] + half * body_velocity[2], body_velocity[0] - half * body_velocity[2]])
+
+
+def slip_ratio(params: TrackedParams, crawler_speed, ground_speed):
+    """Regularised slip ratio λ ∈ [−1, 1] (module docstring), any broadcastable shapes."""
+    denominator = jnp.maximum(jnp.maximum(jnp.abs(crawler_speed), jnp.abs(ground_speed)), params.slip_velocity_floor)
+    return jnp.clip((crawler_speed - ground_speed) / denominator, -1.0, 1.0)
+
+
+def normal_forces(params: TrackedParams):
+    """(2,) [N] normal loads N_r, N_l on flat ground."""
+    half_weight = 0.5 * params.mass * params.gravity
+    return jnp.stack([half_weight, half_weight])
+
+
+def driving_forces(params: TrackedParams, crawler_speed, ground_speed):
+    """(2,) [N] F_dr,i = N_i μ f(λ_i L/K) (eq. 8) and the slip ratios (2,)."""
+    slip = slip_ratio(params, crawler_speed, ground_speed)
+    force = track_traction(slip, normal_forces(params), params.friction, params.shear_modulus, params.contact_length)
+    return force, slip
+
+
+def skid_resistance(params: TrackedParams, body_velocity):
+    """Lateral force F_y [N] and turning-resistance moment M_z [N m] of the simple kinetic skid model."""
+    dtype = body_velocity.dtype
+    half_length = 0.5 * params.contact_length
+    nodes = half_length * jnp.asarray(_GL_NODES, dtype)
+    weights = half_length * jnp.asarray(_GL_WEIGHTS, dtype)
+    load_per_length = params.lateral_friction * params.mass * params.gravity / params.contact_length
+    sliding = jnp.tanh((body_velocity[1] + body_velocity[2] * nodes) / params.sliding_velocity_scale)
+    lateral_force = -load_per_length * jnp.sum(weights * sliding)
+    moment = -load_per_length * jnp.sum(weights * nodes * sliding)
+    return lateral_force, moment
+
+
+def motor_force(params: TrackedParams, torque):
+    """(2,) [N] F_mt,i = sat(τ_i)/R, the sprocket torques saturated at ± torque_limit."""
+    return jnp.clip(torque, -params.torque_limit, params.torque_limit) / params.sprocket_radius
+
+
+def body_acceleration(params: TrackedParams, body_velocity, crawler_speed):
+    """(3,) [m/s², m/s², rad/s²] (v̇_x, v̇_y, φ̈) of eqs. (5)–(7) with the rotating-frame terms."""
+    ground_speed = crawler_ground_speed(params, body_velocity)
+    force, _ = driving_forces(params, crawler_speed, ground_speed)
+    resistance = params.rolling_resistance * normal_forces(params) * jnp.tanh(
+        ground_speed / params.sliding_velocity_scale
+    )
+    net = force - resistance
+    lateral_force, moment = skid_resistance(params, body_velocity)
+    v_x, v_y, yaw_rate = body_velocity[0], body_velocity[1], body_velocity[2]
+    return jnp.stack(
+        [
+            (net[0] + net[1]) / params.mass + v_y * yaw_rate,
+            lateral_force / params.mass - v_x * yaw_rate,
+            (0.5 * params.tread * (net[0] - net[1]) + moment) / params.yaw_inertia,
+        ]
+    )
+
+
+def crawler_mass(params: TrackedParams):
+    """Equivalent crawler mass J_m / R² [kg] of eq. (9)."""
+    return params.motor_inertia / params.sprocket_radius**2
+
+
+def state_derivative(params: TrackedParams, state: TrackedState, torque) -> TrackedState:
+    """Continuous-time dynamics dstate/dt = f(params, state, τ) of eqs. (1)–(9) (module docstring).
+
+    Args:
+      params: :class:`TrackedParams`.
+      state: :class:`TrackedState`.
+      torque: (2,) [N m] sprocket torques (τ_r, τ_l), saturated at ± torque_limit.
+
+    Returns:
+      :class:`TrackedState` of time derivatives (same structure and units per second).
+    """
+    phi = state.pose[2]
+    v_x, v_y, yaw_rate = state.body_velocity[0], state.body_velocity[1], state.body_velocity[2]
+    pose_rate = jnp.stack([v_x * jnp.cos(phi) - v_y * jnp.sin(phi), v_x * jnp.sin(phi) + v_y * jnp.cos(phi), yaw_rate])
+    ground_speed = crawler_ground_speed(params, state.body_velocity)
+    force, _ = driving_forces(params, state.crawler_speed, ground_speed)
+    crawler_acceleration = (motor_force(params, torque) - force) / crawler_mass(params)
+    return TrackedState(
+        pose=pose_rate,
+        body_velocity=body_acceleration(params, state.body_velocity, state.crawler_speed),
+        crawler_speed=crawler_acceleration,
+        sprocket_angle=state.crawler_speed / params.sprocket_radius,
+    )
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Discrete stepper
+
+
+def _solve_crawler_speed(params: TrackedParams, crawler_speed, ground_speed, applied_force, dt):
+    """Backward-Euler crawler speeds v⁺ (2,) [m/s] with frozen ground speeds; implicit gradient (custom_root)."""
+    mass = crawler_mass(params)
+    traction_bound = normal_forces(params) * params.friction
+
+    def residual(speed):
+        force, _ = driving_forces(params, speed, ground_speed)
+        return mass * (speed - crawler_speed) / dt - applied_force + force
+
+    def solve(residual_fn, guess):
+        low = crawler_speed + dt * (applied_force - traction_bound) / mass
+        high = crawler_speed + dt * (applied_force + traction_bound) / mass
+        guess = jnp.clip(guess, low, high)
+
+        def newton(_, carry):
+            speed, low, high = carry
+            value, slope = jax.jvp(residual_fn, (speed,), (jnp.ones_like(speed),))
+            low = jnp.where(value <= 0, speed, low)
+            high = jnp.where(value >= 0, speed, high)
+            candidate = speed - value / slope
+            inside = (candidate >= low) & (candidate <= high)
+            speed = jnp.where(inside, candidate, 0.5 * (low + high))
+            return speed, low, high
+
+        speed, _, _ = jax.lax.fori_loop(0, CRAWLER_SOLVER_ITERATIONS, newton, (guess, low, high))
+        return speed
+
+    def tangent_solve(linear_fn, rhs):
+        # The two crawler residuals are independent: the Jacobian is diagonal.
+        return rhs / linear_fn(jnp.ones_like(rhs))
+
+    return jax.lax.custom_root(residual, crawler_speed, solve, tangent_solve)
+
+
+def _solve3(matrix, rhs):
+    """Solve a 3×3 linear system by Cramer's rule (fuses under XLA; the matrix is near identity here)."""
+    a, b, c = matrix[0], matrix[1], matrix[2]
+    det = jnp.dot(a, jnp.cross(b, c))
+    cols = matrix.T
+    x0 = jnp.dot(rhs, jnp.cross(cols[1], cols[2]))
+    x1 = jnp.dot(cols[0], jnp.cross(rhs, cols[2]))
+    x2 = jnp.dot(cols[0], jnp.cross(cols[1], rhs))
+    return jnp.stack([x0, x1, x2]) / det
+
+
+def step(params: TrackedParams, state: TrackedState, torque, dt) -> tuple[TrackedState, TrackedOutput]:
+    """Advance one vehicle by one plant sub-step of ``dt`` [s] under zero-order-hold torques (2,) [N m].
+
+    The scheme (module docstring): implicit crawler speeds, linearly implicit body velocities, pose at the
+    mid-step heading. Returns the new :class:`TrackedState` and the step's :class:`TrackedOutput`.
+    """
+    applied_force = motor_force(params, torque)
+    ground_speed = crawler_ground_speed(params, state.body_velocity)
+    crawler_speed = _solve_crawler_speed(params, state.crawler_speed, ground_speed, applied_force, dt)
+    driving_force, slip = driving_forces(params, crawler_speed, ground_speed)
+
+    def acceleration(velocity):
+        return body_acceleration(params, velocity, crawler_speed)
+
+    velocity = state.body_velocity
+    accel, jacobian = acceleration(velocity), jax.jacfwd(acceleration)(velocity)
+    eye = jnp.eye(3, dtype=velocity.dtype)
+    new_velocity = velocity + dt * _solve3(eye - dt * jacobian, accel)
+
+    phi = state.pose[2]
+    mid_heading = phi + 0.5 * dt * new_velocity[2]
+    cos_h, sin_h = jnp.cos(mid_heading), jnp.sin(mid_heading)
+    pose = state.pose + dt * jnp.stack(
+        [
+            new_velocity[0] * cos_h - new_velocity[1] * sin_h,
+            new_velocity[0] * sin_h + new_velocity[1] * cos_h,
+            new_velocity[2],
+        ]
+    )
+    sprocket_angle = state.sprocket_angle + dt * crawler_speed / params.sprocket_radius
+    body_rate = (new_velocity - velocity) / dt
+    specific_force = jnp.stack(
+        [body_rate[0] - new_velocity[1] * new_velocity[2], body_rate[1] + new_velocity[0] * new_velocity[2]]
+    )
+    lateral_force, _ = skid_resistance(params, new_velocity)
+    output = TrackedOutput(specific_force, driving_force, applied_force, slip, lateral_force)
+    return TrackedState(pose, new_velocity, crawler_speed, sprocket_angle), output
+
+
+def zero_output(params: TrackedParams, state: TrackedState) -> TrackedOutput:
+    """Output before the first step: zero forces and acceleration, the slip ratio of the initial state."""
+    dtype = state.pose.dtype
+    ground_speed = crawler_ground_speed(params, state.body_velocity)
+    zeros2 = jnp.zeros(2, dtype)
+    return TrackedOutput(zeros2, zeros2, zeros2, slip_ratio(params, state.crawler_speed, ground_speed), jnp.zeros((), dtype))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackedVehicle:
+    """The tracked-vehicle plant as an engine component (no numeric state: parameters are passed to each call)."""
+
+    def step(self, params: TrackedParams, state: TrackedState, control, dt):
+        """:func:`step`; ``control`` is (2,) [N m] sprocket torques."""
+        return step(params, state, control, dt)
+
+    def zero_output(self, params: TrackedParams, state: TrackedState) -> TrackedOutput:
+        """:func:`zero_output`."""
+        return zero_output(params, state)
+
+
+def state_to_vector(state: TrackedState):
+    """Flatten a :class:`TrackedState` to (10,) [x, y, φ, v_x, v_y, φ̇, v_r, v_l, θ_r, θ_l]."""
+    return jnp.concatenate([state.pose, state.body_velocity, state.crawler_speed, state.sprocket_angle])
+
+
+def vector_to_state(vector) -> TrackedState:
+    """Inverse of :func:`state_to_vector`."""
+    return TrackedState(vector[0:3], vector[3:6], vector[6:8], vector[8:10])
+
+

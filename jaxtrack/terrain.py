@@ -1,0 +1,107 @@
+"""Ground models: crawler traction (Wong's shear-displacement law) and named surface presets.
+
+Track traction (paper 1, eq. 8; Wong, *Theory of Ground Vehicles*, 4th ed., ch. 2): with uniform ground pressure
+under a rigid track of contact length L, the shear displacement grows linearly from the front of the contact patch,
+j(x) = λ x, and Janosi–Hanamoto's law τ = τ_max (1 − e^(−j/K)) integrates to
+
+    F = N μ f(a),   f(a) = 1 − (1 − e^(−a)) / a,   a = λ L / K.
+
+``f`` is extended as an odd function of the slip (a skidding track pushes backwards with the same law). It is 0/0 at
+a = 0; below |a| = 0.1 the Taylor series f(a) = Σ_k (−1)^(k+1) a^k / (k+1)! (to k = 8, truncation below 1e-14
+relative) is used, and both branches are evaluated on safe arguments (the "double where" trick) so that the value
+*and* the gradient are exact and finite at zero slip: f(0) = 0, f'(0) = 1/2, hence dF/dλ(0) = N μ L / (2K).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from jaxtrack.errors import ParameterError
+
+_SERIES_SWITCH = 0.1  # |a| below which the Taylor series replaces the closed form
+
+
+def _shear_fraction_positive(a):
+    """f(a) for a >= 0 (dimensionless), exact value and gradient at a = 0."""
+    small = a < _SERIES_SWITCH
+    a_series = jnp.where(small, a, 0.0)
+    # f(a) = a/2! - a^2/3! + a^3/4! - ... - a^8/9!, Horner form.
+    coefficients = [1 / 2, -1 / 6, 1 / 24, -1 / 120, 1 / 720, -1 / 5040, 1 / 40320, -1 / 362880]
+    series = jnp.zeros_like(a_series)
+    for c in reversed(coefficients):
+        series = (series + c) * a_series
+    a_closed = jnp.where(small, 1.0, a)
+    closed = 1.0 + jnp.expm1(-a_closed) / a_closed
+    return jnp.where(small, series, closed)
+
+
+def shear_fraction(a):
+    """Odd shear-displacement traction fraction f(a) ∈ (−1, 1) of a = λ L / K (dimensionless, any shape)."""
+    return _odd_fraction(jnp.asarray(a))
+
+
+def _odd_fraction(a):
+    # sign(a) * f(|a|) written without sign() so that the derivative at a = 0 is f'(0) = 1/2, not 0.
+    positive = a >= 0
+    a_abs = jnp.where(positive, a, -a)
+    value = _shear_fraction_positive(a_abs)
+    return jnp.where(positive, value, -value)
+
+
+def track_traction(slip, normal_force, mu, shear_modulus, contact_length):
+    """Crawler driving force F = N μ f(λ L / K) of Wong's shear-displacement law (paper 1, eq. 8).
+
+    Args:
+      slip: λ, slip ratio [-], any shape; positive when the crawler runs faster than the ground (driving).
+      normal_force: N, normal load on the crawler [N], broadcastable with ``slip``.
+      mu: μ, friction coefficient [-] (τ_max = μ p, cohesion neglected).
+      shear_modulus: K, shear deformation modulus [m].
+      contact_length: L, track contact length [m].
+
+    Returns:
+      Driving force [N], same shape as ``slip``; odd in ``slip``, zero at zero slip with slope N μ L / (2K),
+      tending to ± N μ at large |slip|.
+    """
+    slip = jnp.asarray(slip)
+    return normal_force * mu * _odd_fraction(slip * contact_length / shear_modulus)
+
+
+class Surface(NamedTuple):
+    """Ground surface seen by a rubber crawler.
+
+    Fields:
+      friction: μ [-], longitudinal friction coefficient of eq. (8).
+      shear_modulus: K [m], shear deformation modulus of Janosi's law.
+      lateral_friction: μ_t [-], lateral (skid-steering) resistance coefficient (Wong's simple kinetic model).
+      rolling_resistance: f_r [-], motion-resistance coefficient (resistance force / normal load).
+    """
+
+    friction: float
+    shear_modulus: float
+    lateral_friction: float
+    rolling_resistance: float
+
+
+# Presets for a small rubber-tracked robot. Sources: Wong, Theory of Ground Vehicles (4th ed.), Table 2.x shear
+# moduli (rubber track on concrete K ≈ 5–10 mm, grass/carpet 10–20 mm, firm sand ≈ 10 mm, loose sand 20–30 mm) and
+# friction (rubber on dry concrete 0.7–0.9, tan φ ≈ 0.53–0.70 on dry sand); lateral coefficients μ_t,max 0.5–0.8 on
+# firm ground (Wong ch. 7, skid steering); motion resistance of tracks 0.03–0.06 on firm ground, 0.08–0.15 on loose
+# sand (Wong, Table 7.x). ../shared/REFERENCE.md §1 collects these ranges. Chosen as mid-range values.
+SURFACES: dict[str, Surface] = {
+    "concrete": Surface(friction=0.8, shear_modulus=0.006, lateral_friction=0.7, rolling_resistance=0.03),
+    "carpet": Surface(friction=0.6, shear_modulus=0.015, lateral_friction=0.55, rolling_resistance=0.05),
+    "firm_sand": Surface(friction=0.6, shear_modulus=0.012, lateral_friction=0.5, rolling_resistance=0.06),
+    "loose_sand": Surface(friction=0.5, shear_modulus=0.025, lateral_friction=0.45, rolling_resistance=0.10),
+}
+
+
+def surface(name: str) -> Surface:
+    """The named surface preset; raises :class:`ParameterError` naming the allowed presets."""
+    try:
+        return SURFACES[name]
+    except KeyError:
+        raise ParameterError(
+            f"terrain.surface: unknown surface {name!r}; allowed: {', '.join(sorted(SURFACES))}"
+        ) from None
