@@ -5,8 +5,10 @@ inverse kinematics of eqs. (3)–(4) without slip, v_r,l^ref = v_ref ± (W/2) ω
 ``speed`` over ``ramp_time``; the yaw rate is ``yaw_rate`` for ``turn_start ≤ t < turn_end`` and 0 otherwise.
 
 Measured crawler speed: backward difference of the quantised encoder angles over one control period,
-v_i^meas = R (θ_i,k − θ_i,k−1) / T (a one-sample-delayed, quantised speed — the slip the encoders cannot see is what
-the experiment shows). PI law per crawler, τ_i = K_p e_i + K_i ∫e_i, with conditional-integration anti-windup: the
+v_i^enc = R (θ_i,k − θ_i,k−1) / T, smoothed by a first-order low-pass of cutoff g_v (``speed_filter_cutoff``),
+discretised by backward Euler, v̄_k = (v̄_{k−1} + g_v T v_k^enc) / (1 + g_v T) (unbiased and stable at any g_v T).
+One encoder count is R 2π/3072 / T ≈ 0.034 m/s at 3 ms, so the raw difference is too coarse to close a loop on.
+The encoders cannot see slip: that is what the first experiment shows. PI law per crawler, τ_i = K_p e_i + K_i ∫e_i, with conditional-integration anti-windup: the
 integrator holds while the output is saturated at ± ``torque_limit`` and the error would drive it further.
 """
 
@@ -33,6 +35,7 @@ class CrawlerVelocityParams(NamedTuple):
       yaw_rate: [rad/s] commanded yaw rate during the turn; turn_start, turn_end: [s].
       tread: W [m] and sprocket_radius: R [m], the controller's nominal geometry.
       control_period: T [s], the differencing interval of the encoder speed.
+      speed_filter_cutoff: g_v [rad/s], low-pass cutoff of the encoder speed.
     """
 
     kp: jax.Array
@@ -46,13 +49,16 @@ class CrawlerVelocityParams(NamedTuple):
     tread: jax.Array
     sprocket_radius: jax.Array
     control_period: jax.Array
+    speed_filter_cutoff: jax.Array
 
 
 class CrawlerVelocityState(NamedTuple):
-    """previous_angle: (2,) [rad] last encoder reading; integral: (2,) [m] integrated speed error."""
+    """previous_angle: (2,) [rad] last encoder reading; integral: (2,) [m] integrated speed error;
+    filtered_speed: (2,) [m/s] low-passed encoder speed."""
 
     previous_angle: jax.Array
     integral: jax.Array
+    filtered_speed: jax.Array
 
 
 class CrawlerVelocityInfo(NamedTuple):
@@ -75,6 +81,7 @@ PARAM_RANGES = {
     "tread": (1e-3, 10.0),
     "sprocket_radius": (1e-4, 2.0),
     "control_period": (1e-6, 1.0),
+    "speed_filter_cutoff": (1e-3, 1e6),
 }
 
 
@@ -102,7 +109,7 @@ def body_reference(params: CrawlerVelocityParams, time):
 def init(params: CrawlerVelocityParams, measurement) -> CrawlerVelocityState:
     """Start with the current encoder angles and an empty integrator."""
     angle = measurement.encoder_angle
-    return CrawlerVelocityState(angle, jnp.zeros_like(angle))
+    return CrawlerVelocityState(angle, jnp.zeros_like(angle), jnp.zeros_like(angle))
 
 
 def step(params: CrawlerVelocityParams, state: CrawlerVelocityState, measurement, time):
@@ -111,14 +118,16 @@ def step(params: CrawlerVelocityParams, state: CrawlerVelocityState, measurement
     half_tread = 0.5 * params.tread
     crawler_reference = jnp.stack([reference[0] + half_tread * reference[1], reference[0] - half_tread * reference[1]])
     angle = measurement.encoder_angle
-    measured = params.sprocket_radius * (angle - state.previous_angle) / params.control_period
+    raw_speed = params.sprocket_radius * (angle - state.previous_angle) / params.control_period
+    filter_gain = params.speed_filter_cutoff * params.control_period
+    measured = (state.filtered_speed + filter_gain * raw_speed) / (1.0 + filter_gain)
     error = crawler_reference - measured
     unsaturated = params.kp * error + params.ki * state.integral
     torque = jnp.clip(unsaturated, -params.torque_limit, params.torque_limit)
     winding_up = (jnp.abs(unsaturated) > params.torque_limit) & (jnp.sign(error) == jnp.sign(unsaturated))
     integral = state.integral + jnp.where(winding_up, 0.0, error * params.control_period)
     info = CrawlerVelocityInfo(crawler_reference, measured, reference)
-    return CrawlerVelocityState(angle, integral), torque, info
+    return CrawlerVelocityState(angle, integral, measured), torque, info
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,7 +145,7 @@ class CrawlerVelocityController:
 
 def default_params(dtype=jnp.float32, **overrides) -> CrawlerVelocityParams:
     """Gains for the 5.3 kg vehicle: K_p = 2 N m s/m (force gain 40 N s/m per crawler, ≈ 70 ms time constant for
-    half the vehicle mass), K_i = 20 N m/m; 0.2 m/s after a 1 s ramp, a 0.5 rad/s turn from 4 s to 7 s."""
+    half the vehicle mass), K_i = 20 N m/m, encoder speed filter 50 rad/s; 0.2 m/s after a 1 s ramp, a 0.5 rad/s turn from 4 s to 7 s."""
     values = dict(
         kp=2.0,
         ki=20.0,
@@ -149,6 +158,7 @@ def default_params(dtype=jnp.float32, **overrides) -> CrawlerVelocityParams:
         tread=0.24,
         sprocket_radius=0.05,
         control_period=0.003,
+        speed_filter_cutoff=50.0,
     )
     unknown = set(overrides) - set(values)
     if unknown:

@@ -1,0 +1,122 @@
+"""``jaxtrack`` command line: run bundled experiments, inspect configs, benchmark the engine.
+
+Errors in the input (config keys, ranges, files, options) print one line ``jaxtrack: error: ...`` on stderr and
+exit with code 2; no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from jaxtrack.errors import JaxtrackError
+
+EPILOG = """examples:
+  jaxtrack run experiments/sand_drive.toml --out runs/sand_drive
+  jaxtrack run experiments/sand_drive.toml --out runs/carpet --set variants.loose_sand.terrain.surface=carpet
+  jaxtrack config experiments/sand_drive.toml --set controller.kp=3     (print the resolved config)
+  jaxtrack config --schema                                              (every key with unit and range)
+  jaxtrack bench --quick
+"""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's own errors: one line, exit code 2
+        self.exit(2, f"jaxtrack: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="jaxtrack",
+        description="Batched, differentiable closed-loop simulation of slip-prone ground vehicles "
+        "(tracked vehicle with crawler slip; observers and controllers).",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    run = commands.add_parser(
+        "run",
+        help="run an experiment config (all its variants side by side)",
+        description="Run every variant of CONFIG as one batch and write DIR/metrics.json, DIR/config.toml "
+        "(the resolved config), DIR/trajectories.npz and figures; print a summary table.",
+    )
+    run.add_argument("config", metavar="CONFIG", help="experiment TOML file (see experiments/)")
+    run.add_argument("--out", metavar="DIR", required=True, help="output directory (created if missing)")
+    run.add_argument(
+        "--set",
+        metavar="SECTION.KEY=VALUE",
+        action="append",
+        default=[],
+        help="override a config value (repeatable); variants.NAME.SECTION.KEY=VALUE for one variant",
+    )
+    run.add_argument("--no-figures", action="store_true", help="skip the matplotlib figures")
+
+    show = commands.add_parser(
+        "config",
+        help="print the resolved config of CONFIG, or the schema",
+        description="Validate CONFIG with its overrides and print the resolved config as TOML, or, with --schema, "
+        "every key with its default, unit and allowed range.",
+    )
+    show.add_argument("config", metavar="CONFIG", nargs="?", help="experiment TOML file")
+    show.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[], help="override a value")
+    show.add_argument("--schema", action="store_true", help="print the schema instead")
+
+    bench = commands.add_parser(
+        "bench",
+        help="benchmark the closed loop against a vectorised NumPy version",
+        description="Closed-loop control steps per second of the tracked-vehicle loop at several batch sizes, "
+        "forward and gradient, with compile time and peak memory, next to the same loop in vectorised NumPy.",
+    )
+    from jaxtrack import bench as bench_module
+
+    bench_module.add_arguments(bench)
+    return parser
+
+
+def _run(args) -> int:
+    from jaxtrack import config, experiment
+
+    cfg = config.load(args.config, args.set)
+    experiment.run(cfg, args.out, figures=False if args.no_figures else None)
+    return 0
+
+
+def _config(args) -> int:
+    from jaxtrack import config
+
+    if args.schema:
+        print(config.describe_schema())
+        return 0
+    if not args.config:
+        raise JaxtrackError("config: give CONFIG or --schema")
+    cfg = config.load(args.config, args.set)
+    print(f"# config_sha256 = {cfg.sha256()}")
+    print(config.to_toml(cfg.as_dict()))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        if args.command == "run":
+            return _run(args)
+        if args.command == "config":
+            return _config(args)
+        from jaxtrack import bench
+
+        return bench.run(args)
+    except JaxtrackError as error:
+        print(f"jaxtrack: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("jaxtrack: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

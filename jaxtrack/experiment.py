@@ -1,0 +1,238 @@
+"""Running a config: build the closed loop of each variant, run all variants side by side as one batch, compute
+metrics, write ``metrics.json``, the resolved config, trajectories and figures.
+
+Every variant is rolled out with the same PRNG key (common random numbers: the variants see the same sensor noise
+draws, so their differences come from what the variants change). Same config and seed give bitwise-identical
+metrics on the same machine and JAX version.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxtrack
+from jaxtrack import config as config_lib
+from jaxtrack import engine, sensors
+from jaxtrack.controllers import crawler_velocity
+from jaxtrack.errors import JaxtrackError, ParameterError
+from jaxtrack.plants import tracked
+from jaxtrack.terrain import surface
+
+# A rollout whose speed or yaw rate exceeds these (or that is not finite) is flagged as diverged.
+DIVERGENCE_SPEED = 50.0  # [m/s]
+DIVERGENCE_YAW_RATE = 200.0  # [rad/s]
+
+
+class Built(NamedTuple):
+    """A variant turned into engine objects: the loop (static), its params and the initial plant state."""
+
+    loop: engine.ClosedLoop
+    params: engine.LoopParams
+    initial_state: Any
+    num_steps: int
+
+
+def _dtype(resolved: dict):
+    return jnp.float64 if resolved["experiment"]["dtype"] == "float64" else jnp.float32
+
+
+def build_variant(resolved: dict) -> Built:
+    """Build the tracked-vehicle crawler-velocity loop of one resolved variant (validated parameters)."""
+    exp = resolved["experiment"]
+    dtype = _dtype(resolved)
+    vehicle = {k: v for k, v in resolved["vehicle"].items() if v is not None}
+    terrain = resolved["terrain"]
+    ground = surface(terrain["surface"])._asdict()
+    ground.update({k: v for k, v in terrain.items() if k != "surface" and v is not None})
+    plant_params = tracked.default_params(terrain["surface"], dtype, **vehicle, **ground)
+    if resolved["vehicle"]["yaw_inertia"] is None:
+        m, length, width = vehicle["mass"], vehicle["contact_length"], vehicle["tread"]
+        plant_params = plant_params._replace(yaw_inertia=jnp.asarray(m * (length**2 + width**2) / 12.0, dtype))
+    tracked.validate_params(plant_params)
+    sensor_params = sensors.validate_params(sensors.default_params(dtype, **resolved["sensors"]))
+    ctrl = resolved["controller"]
+    controller_params = crawler_velocity.default_params(
+        dtype,
+        kp=ctrl["kp"],
+        ki=ctrl["ki"],
+        torque_limit=ctrl["torque_limit"],
+        speed_filter_cutoff=ctrl["speed_filter_cutoff"],
+        tread=vehicle["tread"],
+        sprocket_radius=vehicle["sprocket_radius"],
+        control_period=exp["control_period"],
+        **resolved["reference"],
+    )
+    crawler_velocity.validate_params(controller_params)
+    loop = engine.ClosedLoop(
+        tracked.TrackedVehicle(),
+        sensors.TrackedSensors(),
+        crawler_velocity.CrawlerVelocityController(),
+        control_period=float(exp["control_period"]),
+        substeps=int(exp["substeps"]),
+    )
+    init = resolved["initial"]
+    initial_state = tracked.rest_state((init["x"], init["y"], init["phi"]), dtype)
+    num_steps = int(round(exp["duration"] / exp["control_period"]))
+    if num_steps < 1:
+        raise ParameterError("experiment.duration: must cover at least one control period")
+    return Built(loop, engine.LoopParams(plant_params, sensor_params, controller_params), initial_state, num_steps)
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def run_variants(cfg: config_lib.Config):
+    """Roll out all variants as one ``vmap`` batch. Returns (variant names, built of the first, Record (V, N, ...))."""
+    if cfg.experiment["dtype"] == "float64":
+        jax.config.update("jax_enable_x64", True)
+    names = list(cfg.variants)
+    built = [build_variant(cfg.variants[name]) for name in names]
+    first = built[0]
+    params = _stack([b.params for b in built])
+    initial = _stack([b.initial_state for b in built])
+    key = jax.random.key(cfg.experiment["seed"])
+    keys = jnp.stack([key] * len(names))
+    _, records = engine.batch_rollout_jit(first.loop, params, initial, keys, first.num_steps, remat=False)
+    records = jax.device_get(records)
+    return names, first, records
+
+
+def diverged(plant_states) -> np.ndarray:
+    """(V,) bool: a rollout is diverged if any state is not finite or a speed/yaw rate runs away."""
+    velocity = np.asarray(plant_states.body_velocity)
+    finite = np.all(np.isfinite(velocity), axis=(-1, -2)) & np.all(np.isfinite(np.asarray(plant_states.pose)), axis=(-1, -2))
+    with np.errstate(invalid="ignore"):
+        runaway = (np.nanmax(np.abs(velocity[..., :2]), axis=(-1, -2)) > DIVERGENCE_SPEED) | (
+            np.nanmax(np.abs(velocity[..., 2]), axis=-1) > DIVERGENCE_YAW_RATE
+        )
+    return ~finite | runaway
+
+
+def _odometry(records, index: int, tread: float, dt: float):
+    """Encoder dead reckoning (no slip assumed) of variant ``index``: (N, 3) [m, m, rad]."""
+    speed = np.asarray(records.info.measured_speed[index], np.float64)
+    v = 0.5 * (speed[:, 0] + speed[:, 1])
+    omega = (speed[:, 0] - speed[:, 1]) / tread
+    pose0 = np.asarray(records.plant.pose[index, 0], np.float64)
+    heading = pose0[2] + np.concatenate([[0.0], np.cumsum(omega[1:] * dt)])
+    x = pose0[0] + np.concatenate([[0.0], np.cumsum(v[1:] * np.cos(heading[:-1]) * dt)])
+    y = pose0[1] + np.concatenate([[0.0], np.cumsum(v[1:] * np.sin(heading[:-1]) * dt)])
+    return np.stack([x, y, heading], axis=-1)
+
+
+def variant_metrics(records, index: int, resolved: dict, is_diverged: bool) -> dict:
+    """Metrics of one variant (plain floats; ``None`` where a diverged rollout makes them meaningless)."""
+    if is_diverged:
+        keys = ("slip_ratio_mean_abs", "slip_ratio_max_abs", "distance_travelled", "odometry_error_final",
+                "speed_rmse", "heading_error_final")
+        return {**{k: None for k in keys}, "diverged": True}
+    dt = resolved["experiment"]["control_period"]
+    pose = np.asarray(records.plant.pose[index], np.float64)
+    slip = np.asarray(records.output.slip_ratio[index], np.float64)
+    velocity = np.asarray(records.plant.body_velocity[index], np.float64)
+    body_reference = np.asarray(records.info.body_reference[index], np.float64)
+    odometry = _odometry(records, index, resolved["vehicle"]["tread"], dt)
+    commanded_heading = pose[0, 2] + np.cumsum(body_reference[:, 1]) * dt
+    return {
+        "slip_ratio_mean_abs": float(np.mean(np.abs(slip))),
+        "slip_ratio_max_abs": float(np.max(np.abs(slip))),
+        "distance_travelled": float(np.sum(np.linalg.norm(np.diff(pose[:, :2], axis=0), axis=1))),
+        "odometry_error_final": float(np.linalg.norm(odometry[-1, :2] - pose[-1, :2])),
+        "speed_rmse": float(np.sqrt(np.mean((velocity[:, 0] - body_reference[:, 0]) ** 2))),
+        "heading_error_final": float(pose[-1, 2] - commanded_heading[-1]),
+        "diverged": False,
+    }
+
+
+def _git_revision() -> str | None:
+    try:
+        root = Path(__file__).resolve().parent.parent
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or None if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def provenance() -> dict:
+    """Versions and machine recorded next to every result."""
+    device = jax.devices()[0]
+    return {
+        "jaxtrack_version": jaxtrack.__version__,
+        "git_revision": _git_revision(),
+        "jax_version": jax.__version__,
+        "device": f"{device.platform}:{getattr(device, 'device_kind', '')} x{jax.device_count()}",
+        "python": platform.python_version(),
+    }
+
+
+def run(cfg: config_lib.Config, out_dir: str | Path, *, figures: bool | None = None, log=print) -> dict:
+    """Run every variant of ``cfg``, write the outputs into ``out_dir`` and return the metrics document."""
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise JaxtrackError(f"--out {str(out)!r}: cannot create directory ({error.strerror})") from None
+    exp = cfg.experiment
+    log(f"jaxtrack run: {exp['name']} — {len(cfg.variants)} variant(s) × {exp['duration']:g} s at "
+        f"{exp['control_period'] * 1e3:g} ms ({exp['dtype']}), compiling and running ...")
+    start = time.perf_counter()
+    names, first, records = run_variants(cfg)
+    wall = time.perf_counter() - start
+    flags = diverged(records.plant)
+    runs = {name: variant_metrics(records, i, cfg.variants[name], bool(flags[i])) for i, name in enumerate(names)}
+    document = {
+        "experiment": exp["name"],
+        "config_sha256": cfg.sha256(),
+        **provenance(),
+        "wall_s": wall,
+        "runs": runs,
+    }
+    (out / "metrics.json").write_text(json.dumps(document, indent=2) + "\n")
+    (out / "config.toml").write_text(config_lib.to_toml(cfg.as_dict()))
+    arrays = {"time": np.asarray(records.time[0]), "variants": np.asarray(names)}
+    for i, name in enumerate(names):
+        arrays[f"{name}/pose"] = np.asarray(records.plant.pose[i])
+        arrays[f"{name}/body_velocity"] = np.asarray(records.plant.body_velocity[i])
+        arrays[f"{name}/crawler_speed"] = np.asarray(records.plant.crawler_speed[i])
+        arrays[f"{name}/torque"] = np.asarray(records.control[i])
+        arrays[f"{name}/slip_ratio"] = np.asarray(records.output.slip_ratio[i])
+        arrays[f"{name}/driving_force"] = np.asarray(records.output.driving_force[i])
+        arrays[f"{name}/reference_speed"] = np.asarray(records.info.reference_speed[i])
+        arrays[f"{name}/measured_speed"] = np.asarray(records.info.measured_speed[i])
+        arrays[f"{name}/odometry"] = _odometry(records, i, cfg.variants[name]["vehicle"]["tread"], exp["control_period"])
+    np.savez_compressed(out / "trajectories.npz", **arrays)
+    if figures if figures is not None else cfg.base["output"]["figures"]:
+        from jaxtrack import plotting
+
+        plotting.crawler_velocity_figures(arrays, names, out)
+    for name in names:
+        if runs[name]["diverged"]:
+            log(f"warning: variant {name!r} diverged (non-finite or runaway state); its metrics are null")
+    log(summary_table(runs))
+    log(f"wrote {out / 'metrics.json'} ({wall:.1f} s)")
+    return document
+
+
+def summary_table(runs: dict) -> str:
+    """Metrics as a fixed-width table, one row per variant."""
+    metric_names = [k for k in next(iter(runs.values()))]
+    width = max(len(n) for n in runs) + 2
+    header = "variant".ljust(width) + "".join(m[:22].rjust(24) for m in metric_names)
+    rows = [header]
+    for name, metrics in runs.items():
+        cells = []
+        for m in metric_names:
+            value = metrics[m]
+            cells.append(("-" if value is None else f"{value}" if isinstance(value, bool) else f"{value:.4g}").rjust(24))
+        rows.append(name.ljust(width) + "".join(cells))
+    return "\n".join(rows)
