@@ -1,6 +1,8 @@
 """Experiment configs: a typed schema with units and ranges, TOML loading, ``--set`` overrides and variants.
 
-A config is one TOML file with the sections of :data:`SCHEMA`. Every value has a type, a unit and an allowed range
+A config is one TOML file with the sections of :func:`schema` for its ``controller.kind`` (the common sections
+experiment, vehicle, terrain, sensors, initial, output plus the controller's own: [controller] and [reference] for
+``crawler_velocity``, [controller] and [trajectory] for ``position``). Every value has a type, a unit and an allowed range
 (or set of choices); unknown keys and out-of-range values raise :class:`~jaxtrack.errors.ConfigError` with a one-line
 message naming the key and the allowed range. Missing keys take their defaults; a default of ``None`` means "taken
 from elsewhere" (the terrain coefficients default to the chosen surface preset).
@@ -41,8 +43,12 @@ class Field:
     high: float | None = None
     choices: tuple[str, ...] | None = None
     help: str = ""
+    length: int | None = None  # for kind "floats": the required number of elements
 
     def describe_range(self) -> str:
+        if self.kind == "floats":
+            unit = f" {self.unit}" if self.unit else ""
+            return f"{self.length} numbers, each in [{self.low:g}, {self.high:g}]{unit}"
         if self.choices is not None:
             return "one of " + ", ".join(self.choices)
         if self.kind == "bool":
@@ -55,7 +61,19 @@ def _f(default, unit, low, high, help=""):
     return Field("float", default, unit, low, high, None, help)
 
 
-SCHEMA: dict[str, dict[str, Field]] = {
+def _floats(default, unit, low, high, help=""):
+    return Field("floats", tuple(default), unit, low, high, None, help, len(default))
+
+
+def _bool(default, help=""):
+    return Field("bool", default, help=help)
+
+
+def _choice(default, choices, help=""):
+    return Field("str", default, choices=tuple(choices), help=help)
+
+
+COMMON_SCHEMA: dict[str, dict[str, Field]] = {
     "experiment": {
         "name": Field("str", "experiment", help="name recorded in metrics.json"),
         "description": Field("str", "", help="free text"),
@@ -93,8 +111,14 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "camera_rate": _f(60.0, "Hz", 1e-3, 1e4, "camera frame rate (Table 2)"),
         "camera_noise_std": _f(0.002, "m", 0.0, 10.0),
     },
+}
+
+CONTROLLER_KINDS = ("crawler_velocity", "position")
+
+KIND_SCHEMAS: dict[str, dict[str, dict[str, Field]]] = {}
+KIND_SCHEMAS["crawler_velocity"] = {
     "controller": {
-        "kind": Field("str", "crawler_velocity", choices=("crawler_velocity",), help="controller family"),
+        "kind": _choice("crawler_velocity", CONTROLLER_KINDS, "controller family"),
         "kp": _f(2.0, "N m s/m", 0.0, 1e4, "crawler speed P gain"),
         "ki": _f(20.0, "N m/m", 0.0, 1e6, "crawler speed I gain"),
         "torque_limit": _f(1.0, "N m", 1e-6, 1e5, "controller output saturation"),
@@ -107,29 +131,91 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "turn_start": _f(4.0, "s", 0.0, 1e5),
         "turn_end": _f(7.0, "s", 0.0, 1e5),
     },
-    "initial": {
-        "x": _f(0.0, "m", -1e4, 1e4),
-        "y": _f(0.0, "m", -1e4, 1e4),
-        "phi": _f(0.0, "rad", -100.0, 100.0),
+}
+KIND_SCHEMAS["position"] = {
+    "controller": {
+        "kind": _choice("position", CONTROLLER_KINDS, "controller family"),
+        "position_p": _floats((100.0, 100.0, 0.0), "1/s^2", 0.0, 1e5, "K_pp for (x, y, phi), Table 4"),
+        "position_d": _floats((20.0, 20.0, 0.0), "1/s", 0.0, 1e4, "K_pd for (x, y, phi), Table 4"),
+        "force_p": _f(0.2, "", 0.0, 100.0, "K_fp, force P gain"),
+        "force_i": _f(500.0, "1/s", 0.0, 1e5, "K_fi, force I gain"),
+        "dob_cutoff": _f(188.4, "rad/s", 1e-2, 1e5, "motor DOB cutoff"),
+        "dfob_cutoff": _f(188.4, "rad/s", 1e-2, 1e5, "DFOB cutoff g_DF"),
+        "wob_cutoff": _f(31.4, "rad/s", 1e-2, 1e5, "WOB cutoff g_W"),
+        "velocity_filter_cutoff": _f(188.4, "rad/s", 1e-2, 1e5, "low-pass of the encoder motor velocity"),
+        "vtvc": _bool(True, "virtual-turning velocity control on"),
+        "vtvc_gain": _f(0.1, "", 0.0, 1e3, "K_vt"),
+        "velocity_p": _f(1.0, "1/s", 0.0, 1e4, "K_vp"),
+        "vtvc_limit": _f(10.0, "rad/s", 0.0, 1e3, "limit of the virtual-turning velocity"),
+        "vtvc_speed_floor": _f(0.02, "m/s", 1e-6, 10.0, "regularisation of 1/v_x in eq. 30"),
+        "turning_rate_floor": _f(0.05, "rad/s", 1e-6, 10.0, "regularisation of 1/phi_dot in eqs. 16-17"),
+        "wob_compensation": _bool(True, "feed back the WOB's translational disturbance (eq. 34)"),
+        "wob_yaw_compensation": _bool(False, "also compensate the WOB's yaw disturbance (not in the paper)"),
+        "dob_compensation": _bool(False, "add the motor DOB estimate to the motor torque"),
+        "distribution": _choice("itc", ("itc", "matrix_d"), "driving-force distribution"),
+        "observer_method": _choice("tustin", ("tustin", "backward_euler", "zoh"), "discretisation of DOB/DFOB/WOB"),
+        "velocity_source": _choice("tvnn", ("tvnn", "encoder"), "translational velocity estimate"),
+        "tvnn_checkpoint": Field("str", "tvnn", help="TVNN checkpoint directory (relative to the config file's folder "
+                                 "or absolute; 'tvnn' is the shipped network)"),
+        "torque_limit": _f(1.0, "N m", 1e-6, 1e5, "sprocket torque saturation"),
+        "yaw_inertia": _f(None, "kg m^2", 1e-9, 1e6, "nominal J_v; default the plant's"),
     },
-    "output": {
-        "figures": Field("bool", True, help="write matplotlib figures"),
+    "trajectory": {
+        "name": _choice("circle", ("turning", "linear", "quadratic", "circle"), "position command (Table 5, Sec. V)"),
+        "heading_from_path": _bool(False, "command the path tangent as heading"),
+        "start_at_command": _bool(True, "start at x^cmd(0) with the path heading (else at [initial])"),
     },
 }
 
+for _kind_schema in KIND_SCHEMAS.values():
+    _kind_schema.update(
+        {
+            "initial": {
+                "x": _f(0.0, "m", -1e4, 1e4),
+                "y": _f(0.0, "m", -1e4, 1e4),
+                "phi": _f(0.0, "rad", -100.0, 100.0),
+            },
+            "output": {
+                "figures": _bool(True, "write matplotlib figures"),
+            },
+        }
+    )
+
+
+def schema(kind: str) -> dict[str, dict[str, Field]]:
+    """The full schema of configs whose ``controller.kind`` is ``kind``."""
+    if kind not in KIND_SCHEMAS:
+        raise ConfigError(f"controller.kind = {kind!r}: allowed values are {', '.join(CONTROLLER_KINDS)}")
+    return {**COMMON_SCHEMA, **KIND_SCHEMAS[kind]}
+
+
+SCHEMA = schema("crawler_velocity")
+
 STATIC_SECTIONS = ("experiment", "output")
+STATIC_KEYS = ("controller.kind", "controller.observer_method", "trajectory.start_at_command", "trajectory.name")
 
 
-def _schema_field(section: str, key: str) -> Field:
-    if section not in SCHEMA:
-        raise ConfigError(f"unknown section {section!r}; allowed: {', '.join(SCHEMA)}, variants")
-    fields = SCHEMA[section]
+def _schema_field(section: str, key: str, table: dict) -> Field:
+    if section not in table:
+        raise ConfigError(f"unknown section {section!r}; allowed: {', '.join(table)}, variants")
+    fields = table[section]
     if key not in fields:
         raise ConfigError(f"unknown key '{section}.{key}'; allowed in [{section}]: {', '.join(fields)}")
     return fields[key]
 
 
 def _check_value(path: str, field: Field, value: Any) -> Any:
+    if field.kind == "floats":
+        if not isinstance(value, (list, tuple)) or len(value) != field.length:
+            raise ConfigError(f"{path} = {value!r}: expected {field.describe_range()}")
+        items = []
+        for item in value:
+            if isinstance(item, bool) or not isinstance(item, (int, float)) or not math.isfinite(item):
+                raise ConfigError(f"{path} = {value!r}: expected {field.describe_range()}")
+            if item < field.low or item > field.high:
+                raise ConfigError(f"{path} = {value!r}: element {item!r} outside {field.describe_range()}")
+            items.append(float(item))
+        return tuple(items)
     if field.kind == "bool":
         if not isinstance(value, bool):
             raise ConfigError(f"{path} = {value!r}: expected true or false")
@@ -167,18 +253,18 @@ def _flatten(table: dict, prefix: str = "") -> dict[str, Any]:
     return flat
 
 
-def _apply(resolved: dict, path: str, value: Any) -> None:
+def _apply(resolved: dict, path: str, value: Any, table: dict) -> None:
     parts = path.split(".")
     if len(parts) != 2:
         raise ConfigError(f"key {path!r}: expected 'section.key'")
     section, key = parts
-    field = _schema_field(section, key)
+    field = _schema_field(section, key, table)
     resolved[section][key] = _check_value(path, field, value)
 
 
-def defaults() -> dict[str, dict[str, Any]]:
-    """The schema's default values, section by section."""
-    return {section: {key: f.default for key, f in fields.items()} for section, fields in SCHEMA.items()}
+def defaults(kind: str = "crawler_velocity") -> dict[str, dict[str, Any]]:
+    """The schema's default values, section by section, for controller ``kind``."""
+    return {section: {key: f.default for key, f in fields.items()} for section, fields in schema(kind).items()}
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -231,21 +317,29 @@ def resolve(data: dict, overrides: list[str] | tuple[str, ...] = (), source: str
     variant_tables = data.pop("variants", {})
     if not isinstance(variant_tables, dict):
         raise ConfigError("variants: expected a table of named variant tables")
-    base = defaults()
+    controller_table = data.get("controller", {})
+    kind = controller_table.get("kind", "crawler_velocity") if isinstance(controller_table, dict) else None
+    parsed_overrides = [parse_override(text) for text in overrides]
+    for path, value in parsed_overrides:
+        if path == "controller.kind":
+            kind = value
+    if not isinstance(kind, str):
+        raise ConfigError(f"controller.kind = {kind!r}: allowed values are {', '.join(CONTROLLER_KINDS)}")
+    table_schema = schema(kind)
+    base = defaults(kind)
     for section, table in data.items():
-        if section not in SCHEMA:
-            raise ConfigError(f"unknown section {section!r}; allowed: {', '.join(SCHEMA)}, variants")
+        if section not in table_schema:
+            raise ConfigError(f"unknown section {section!r}; allowed: {', '.join(table_schema)}, variants")
         if not isinstance(table, dict):
             raise ConfigError(f"[{section}]: expected a table, got {table!r}")
         for path, value in _flatten(table, section + ".").items():
-            _apply(base, path, value)
+            _apply(base, path, value, table_schema)
     variant_overrides: dict[str, dict[str, Any]] = {}
     for name, table in variant_tables.items():
         if not isinstance(table, dict):
             raise ConfigError(f"variants.{name}: expected a table of overrides")
         variant_overrides[name] = _flatten(table)
-    for text in overrides:
-        path, value = parse_override(text)
+    for path, value in parsed_overrides:
         if path.startswith("variants."):
             parts = path.split(".", 2)
             if len(parts) != 3:
@@ -254,22 +348,22 @@ def resolve(data: dict, overrides: list[str] | tuple[str, ...] = (), source: str
                 raise ConfigError(f"--set {path}: unknown variant {parts[1]!r}; have: {', '.join(variant_overrides)}")
             variant_overrides[parts[1]][parts[2]] = value
         else:
-            _apply(base, path, value)
+            _apply(base, path, value, table_schema)
     variants: dict[str, dict] = {}
     for name, flat in (variant_overrides or {"base": {}}).items():
         resolved = copy.deepcopy(base)
         for path, value in flat.items():
             section = path.split(".", 1)[0]
-            if section in STATIC_SECTIONS:
-                raise ConfigError(f"variants.{name}.{path}: variants may not change [{section}] (shared by the batch)")
+            if section in STATIC_SECTIONS or path in STATIC_KEYS:
+                raise ConfigError(f"variants.{name}.{path}: variants may not change {path} (shared by the batch)")
             try:
-                _apply(resolved, path, value)
+                _apply(resolved, path, value, table_schema)
             except ConfigError as error:
                 raise ConfigError(f"variants.{name}: {error}") from None
         variants[name] = resolved
     for name, resolved in variants.items():
-        ref = resolved["reference"]
-        if ref["turn_end"] < ref["turn_start"]:
+        ref = resolved.get("reference")
+        if ref is not None and ref["turn_end"] < ref["turn_start"]:
             where = "reference.turn_end" if name == "base" else f"variants.{name}.reference.turn_end"
             raise ConfigError(f"{where} = {ref['turn_end']!r}: must be >= reference.turn_start ({ref['turn_start']!r})")
     return Config(base, variants, source)
@@ -301,6 +395,8 @@ def to_toml(data: dict) -> str:
             return json.dumps(value)
         if isinstance(value, float):
             return repr(value)
+        if isinstance(value, (list, tuple)):
+            return "[" + ", ".join(scalar(v) for v in value) + "]"
         return str(value)
 
     lines = []
@@ -317,10 +413,12 @@ def to_toml(data: dict) -> str:
     return "\n".join(lines)
 
 
-def describe_schema() -> str:
+def describe_schema(kind: str | None = None) -> str:
     """Human-readable listing of every key with its default, unit and range (for ``jaxtrack config --schema``)."""
+    if kind is None:
+        return "\n\n".join(f"# controller.kind = {k!r}\n" + describe_schema(k) for k in CONTROLLER_KINDS)
     lines = []
-    for section, fields in SCHEMA.items():
+    for section, fields in schema(kind).items():
         lines.append(f"[{section}]")
         for key, field in fields.items():
             default = "(preset/derived)" if field.default is None else repr(field.default)
