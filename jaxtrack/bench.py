@@ -1,0 +1,558 @@
+"""``jaxtrack bench``: throughput of the closed loop in simulated control steps per second.
+
+The loop is the engine's :class:`jaxtrack.engine.ClosedLoop` of the tracked vehicle
+(:class:`jaxtrack.plants.tracked.TrackedVehicle` on loose sand, so that the crawlers slip), its sensors
+(:class:`jaxtrack.sensors.TrackedSensors`) and the crawler-velocity PI controller, with T = 3 ms and 6 plant sub-steps
+per control step, all parameters at their defaults except the friction coefficient, drawn per rollout
+(μ ~ U(0.4, 0.6)); every rollout has its own PRNG key.
+
+Measured, at each batch size B:
+
+* ``jax forward``: :func:`jaxtrack.engine.batch_rollout` (``vmap`` of the ``lax.scan`` rollout) under ``jit``, with
+  the batch sharded over all local devices by :func:`jaxtrack.engine.shard_batch` when B is a multiple of the device
+  count (jaxtrack exposes every CPU core as a host device; B = 1 runs on one device). The timed function returns the
+  final :class:`jaxtrack.engine.LoopState` of every rollout (plant, sensor and controller states, the averaged plant
+  output); the per-tick :class:`jaxtrack.engine.Record` is not returned, so XLA removes it (``tests/test_bench.py``
+  checks that the executable's memory does not grow with the number of steps).
+* ``jax grad``: ``jax.value_and_grad`` (reverse mode, the engine's ``jax.checkpoint`` per control step) of the mean
+  squared final-position error against the reference path's end point with respect to the controller gains
+  (K_p, K_i), shared by the batch; its time over the forward time is reported as ``grad/fwd``.
+* ``numpy forward``: the same loop in plain vectorised NumPy (:mod:`jaxtrack.bench_numpy`), one process, one core.
+
+steps/s = B × steps / (best wall time of a few repeats, after one warm-up call, ``block_until_ready``).
+compile_s = ``jit(...).lower(...)`` + ``.compile()`` wall time. peak_mem_MB: for JAX, XLA's
+``compiled.memory_analysis()`` of the executable, arguments + outputs + temporaries − aliased, summed over the
+devices it runs on; for NumPy, the ``tracemalloc`` peak of a short rollout at that batch (NumPy reports its array
+allocations to tracemalloc). The process's peak RSS is reported in the JSON's ``machine`` section as well.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import platform
+import resource
+import sys
+import time
+import tracemalloc
+from typing import Any
+
+from jaxtrack.errors import ConfigError
+
+DEFAULT_BATCHES = (1, 64, 1024, 4096, 16384)
+QUICK_BATCHES = (1, 64, 1024, 4096)
+DEFAULT_STEPS = 100
+QUICK_STEPS = 20
+MAX_BATCH = 1 << 20
+MAX_STEPS = 100_000
+CONTROL_PERIOD = 0.003
+SUBSTEPS = 6
+SURFACE = "loose_sand"
+FRICTION_RANGE = (0.4, 0.6)
+SPEEDUP_TARGET = 10.0
+TARGET_BATCH = 4096
+# A configuration's repeats stop once their total wall time exceeds MIN_TIMED_S (at least MIN_REPEATS repeats,
+# MAX_REPEATS at most); a single call longer than LONG_CALL_S is repeated once only.
+MIN_REPEATS, MAX_REPEATS, MIN_TIMED_S, LONG_CALL_S = 2, 5, 1.0, 4.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the bench options to ``parser`` (the ``jaxtrack bench`` sub-command or a stand-alone parser)."""
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"short run, under a minute: batches {','.join(map(str, QUICK_BATCHES))} and {QUICK_STEPS} steps "
+        "unless --batches/--steps are given",
+    )
+    parser.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH")
+    parser.add_argument(
+        "--batches",
+        metavar="B1,B2,...",
+        help=f"comma-separated batch sizes, each in [1, {MAX_BATCH}] (default {','.join(map(str, DEFAULT_BATCHES))})",
+    )
+    parser.add_argument(
+        "--steps",
+        metavar="N",
+        help=f"control steps per timed rollout, in [1, {MAX_STEPS}] (default {DEFAULT_STEPS}; {QUICK_STEPS} with --quick)",
+    )
+    parser.add_argument("--no-numpy", action="store_true", help="skip the NumPy reference")
+    parser.add_argument("--no-grad", action="store_true", help="skip the gradient pass")
+    parser.add_argument(
+        "--dtype", choices=("float32", "float64"), default="float32", help="floating-point type (default float32)"
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """Validated bench options."""
+
+    batches: tuple[int, ...]
+    steps: int
+    dtype: str
+    quick: bool
+    numpy: bool
+    grad: bool
+    json_path: str | None
+
+
+def _parse_int(text: Any, option: str, low: int, high: int) -> int:
+    try:
+        value = int(str(text).strip())
+    except ValueError:
+        raise ConfigError(f"{option}: expected an integer in [{low}, {high}], got {text!r}") from None
+    if not low <= value <= high:
+        raise ConfigError(f"{option}: {value} is outside the allowed range [{low}, {high}]")
+    return value
+
+
+def settings_from_args(args: argparse.Namespace) -> Settings:
+    """Check the options; raise a one-line :class:`jaxtrack.errors.ConfigError` naming the option and its range."""
+    quick = bool(getattr(args, "quick", False))
+    batches_text = getattr(args, "batches", None)
+    if batches_text is None:
+        batches = QUICK_BATCHES if quick else DEFAULT_BATCHES
+    else:
+        items = [item for item in str(batches_text).split(",")]
+        if not items or any(not item.strip() for item in items):
+            raise ConfigError(f"--batches: expected comma-separated integers in [1, {MAX_BATCH}], got {batches_text!r}")
+        batches = tuple(_parse_int(item, "--batches", 1, MAX_BATCH) for item in items)
+    steps_value = getattr(args, "steps", None)
+    steps = (QUICK_STEPS if quick else DEFAULT_STEPS) if steps_value is None else _parse_int(
+        steps_value, "--steps", 1, MAX_STEPS
+    )
+    dtype = getattr(args, "dtype", None) or "float32"
+    if dtype not in ("float32", "float64"):
+        raise ConfigError(f"--dtype: expected float32 or float64, got {dtype!r}")
+    return Settings(
+        batches=tuple(dict.fromkeys(batches)),
+        steps=steps,
+        dtype=dtype,
+        quick=quick,
+        numpy=not getattr(args, "no_numpy", False),
+        grad=not getattr(args, "no_grad", False),
+        json_path=getattr(args, "json", None),
+    )
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The benchmarked loop
+
+
+def build_loop():
+    """The benchmarked :class:`jaxtrack.engine.ClosedLoop` (T = 3 ms, 6 sub-steps)."""
+    from jaxtrack import engine, sensors
+    from jaxtrack.controllers import crawler_velocity
+    from jaxtrack.plants import tracked
+
+    return engine.ClosedLoop(
+        tracked.TrackedVehicle(),
+        sensors.TrackedSensors(),
+        crawler_velocity.CrawlerVelocityController(),
+        control_period=CONTROL_PERIOD,
+        substeps=SUBSTEPS,
+    )
+
+
+def base_params(dtype, **sensor_overrides):
+    """Default :class:`jaxtrack.engine.LoopParams` on loose sand (unbatched)."""
+    from jaxtrack import engine, sensors
+    from jaxtrack.controllers import crawler_velocity
+    from jaxtrack.plants import tracked
+
+    return engine.LoopParams(
+        tracked.default_params(SURFACE, dtype),
+        sensors.default_params(dtype, **sensor_overrides),
+        crawler_velocity.default_params(dtype),
+    )
+
+
+def params_axes():
+    """``in_axes`` of the bench's parameters: the plant friction per rollout, everything else shared."""
+    from jaxtrack import engine
+    from jaxtrack.plants import tracked
+
+    plant = tracked.TrackedParams(*([None] * len(tracked.TrackedParams._fields)))._replace(friction=0)
+    return engine.LoopParams(plant, None, None)
+
+
+def draw_friction(batch: int, seed: int = 0):
+    """Per-rollout friction coefficients (NumPy float64), the same for the JAX and NumPy loops."""
+    import numpy as np
+
+    return np.random.default_rng(seed).uniform(*FRICTION_RANGE, size=batch)
+
+
+def reference_end_point(controller_params, num_steps: int, control_period: float = CONTROL_PERIOD):
+    """(x, y) [m] end point of the controller's body reference (v_ref, ω_ref) integrated as a unicycle from the
+    origin over ``num_steps`` control periods (the target of the gradient's loss)."""
+    import numpy as np
+
+    speed, ramp = float(controller_params.speed), max(float(controller_params.ramp_time), 1e-9)
+    yaw_rate, start, end = float(controller_params.yaw_rate), float(controller_params.turn_start), float(
+        controller_params.turn_end
+    )
+    x = y = heading = 0.0
+    for k in range(num_steps):
+        t = k * control_period
+        v = speed * min(max(t / ramp, 0.0), 1.0)
+        w = yaw_rate if start <= t < end else 0.0
+        x += control_period * v * math.cos(heading + 0.5 * control_period * w)
+        y += control_period * v * math.sin(heading + 0.5 * control_period * w)
+        heading += control_period * w
+    return np.asarray([x, y])
+
+
+def forward_function(loop, params, plant_state, num_steps: int):
+    """``f(friction (B,), keys (B, 2)) -> final LoopState`` of a batch of rollouts (to be jitted)."""
+    from jaxtrack import engine
+
+    axes = params_axes()
+
+    def forward(friction, keys):
+        batch_params = params._replace(plant=params.plant._replace(friction=friction))
+        final, _ = engine.batch_rollout(loop, batch_params, plant_state, keys, num_steps, params_axes=axes, state_axes=None)
+        return final
+
+    return forward
+
+
+def loss_function(loop, params, plant_state, num_steps: int, target):
+    """``loss(gains (2,) = (K_p, K_i), friction (B,), keys) -> mean_b |p_b(T_end) − target|²`` [m²]."""
+    import jax.numpy as jnp
+
+    from jaxtrack import engine
+
+    axes = params_axes()
+    dtype = params.plant.mass.dtype
+    target = jnp.asarray(target, dtype)
+
+    def loss(gains, friction, keys):
+        controller = params.controller._replace(kp=gains[0], ki=gains[1])
+        batch_params = params._replace(plant=params.plant._replace(friction=friction), controller=controller)
+        final, _ = engine.batch_rollout(loop, batch_params, plant_state, keys, num_steps, params_axes=axes, state_axes=None)
+        error = final.plant.pose[:, :2] - target
+        return jnp.mean(jnp.sum(error * error, axis=-1))
+
+    return loss
+
+
+def _inputs(batch: int, dtype, seed: int = 0):
+    """(friction, keys) placed for the run: sharded over all local devices when the batch divides evenly.
+
+    Returns (friction, keys, number of devices used)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxtrack import engine
+
+    friction = jnp.asarray(draw_friction(batch, seed), dtype)
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+    devices = jax.local_device_count()
+    if devices > 1 and batch % devices == 0:
+        friction, keys = engine.shard_batch((friction, keys))
+        return friction, keys, devices
+    device = jax.local_devices()[0]
+    return jax.device_put(friction, device), jax.device_put(keys, device), 1
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Measurement
+
+
+def _memory_mb(compiled, devices: int) -> float | None:
+    """Arguments + outputs + temporaries − aliased bytes of a compiled executable, summed over ``devices`` [MB]."""
+    try:
+        stats = compiled.memory_analysis()
+    except Exception:  # pragma: no cover - backends without memory analysis
+        return None
+    if stats is None:
+        return None
+    if isinstance(stats, (list, tuple)):
+        stats = stats[0]
+    total = (
+        stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes - stats.alias_size_in_bytes
+    )
+    return devices * total / 1e6
+
+
+def _temp_bytes(compiled) -> int | None:
+    try:
+        stats = compiled.memory_analysis()
+    except Exception:  # pragma: no cover
+        return None
+    if isinstance(stats, (list, tuple)):
+        stats = stats[0]
+    return None if stats is None else int(stats.temp_size_in_bytes)
+
+
+def _time_calls(call, first_s: float | None = None) -> list[float]:
+    """Wall times of repeated calls of ``call()`` (which blocks until its result is ready)."""
+    times: list[float] = []
+    if first_s is not None and first_s > LONG_CALL_S:
+        limit = 1
+    else:
+        limit = MAX_REPEATS
+    while len(times) < limit:
+        start = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - start)
+        if len(times) >= MIN_REPEATS and sum(times) >= MIN_TIMED_S:
+            break
+        if times[-1] > LONG_CALL_S and len(times) >= 1:
+            break
+    return times
+
+
+def measure_jax(loop, params, plant_state, batch: int, steps: int, dtype, mode: str, target=None) -> dict:
+    """Compile and time the JAX forward pass or gradient at one batch size; returns a result row."""
+    import jax
+    import jax.numpy as jnp
+
+    friction, keys, devices = _inputs(batch, dtype)
+    if mode == "forward":
+        fn = jax.jit(forward_function(loop, params, plant_state, steps))
+        args = (friction, keys)
+    else:
+        fn = jax.jit(jax.value_and_grad(loss_function(loop, params, plant_state, steps, target)))
+        gains = jnp.stack([params.controller.kp, params.controller.ki]).astype(dtype)
+        args = (gains, friction, keys)
+    start = time.perf_counter()
+    lowered = fn.lower(*args)
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - start
+
+    def call():
+        return jax.block_until_ready(compiled(*args))
+
+    start = time.perf_counter()
+    out = call()
+    first_s = time.perf_counter() - start
+    times = _time_calls(call, first_s)
+    best = min(times)
+    row = {
+        "impl": "jax",
+        "mode": mode,
+        "batch": batch,
+        "steps": steps,
+        "devices": devices,
+        "sharded": devices > 1,
+        "seconds": best,
+        "seconds_all": times,
+        "steps_per_s": batch * steps / best,
+        "compile_s": compile_s,
+        "first_call_s": first_s,
+        "peak_mem_mb": _memory_mb(compiled, devices),
+        "memory_source": "xla_memory_analysis",
+    }
+    if mode == "grad":
+        value, grad = out
+        row["loss"] = float(value)
+        row["grad"] = [float(g) for g in jax.device_get(grad)]
+    else:
+        row["mean_final_x"] = float(jnp.mean(out.plant.pose[:, 0]))
+    return row
+
+
+def measure_numpy(params, plant_state, batch: int, steps: int, dtype) -> dict:
+    """Time the NumPy loop at one batch size; memory from tracemalloc on a short separate rollout."""
+    import numpy as np
+
+    from jaxtrack import bench_numpy
+
+    friction = draw_friction(batch).astype(dtype)
+    numpy_params = params._replace(plant=params.plant._replace(friction=friction))
+    run_kwargs = dict(control_period=CONTROL_PERIOD, substeps=SUBSTEPS, dtype=np.dtype(dtype))
+    out = {}
+
+    def call():
+        out["final"], _ = bench_numpy.rollout(numpy_params, plant_state, batch, steps, **run_kwargs)
+
+    times = _time_calls(call)
+    best = min(times)
+    tracemalloc.start()
+    base = tracemalloc.get_traced_memory()[0]
+    bench_numpy.rollout(numpy_params, plant_state, batch, min(steps, 2), **run_kwargs)
+    peak = tracemalloc.get_traced_memory()[1] - base
+    tracemalloc.stop()
+    return {
+        "impl": "numpy",
+        "mode": "forward",
+        "batch": batch,
+        "steps": steps,
+        "devices": 1,
+        "sharded": False,
+        "seconds": best,
+        "seconds_all": times,
+        "steps_per_s": batch * steps / best,
+        "compile_s": None,
+        "first_call_s": None,
+        "peak_mem_mb": peak / 1e6,
+        "memory_source": "tracemalloc",
+        "mean_final_x": float(np.mean(out["final"].plant.x)),
+    }
+
+
+def machine_info() -> dict:
+    """The machine and software the bench ran on."""
+    import jax
+    import jaxlib
+    import numpy as np
+
+    affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "cpu_affinity": affinity,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "backend": jax.default_backend(),
+        "devices": [str(device) for device in jax.local_devices()],
+        "device_count": jax.local_device_count(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
+def _format_table(rows: list[dict]) -> str:
+    header = ("impl", "mode", "batch", "steps/s", "compile_s", "peak_MB", "grad/fwd", "x numpy")
+    lines = []
+    for row in rows:
+        def fmt(value, spec):
+            return "-" if value is None else format(value, spec)
+
+        lines.append(
+            (
+                row["impl"],
+                row["mode"],
+                str(row["batch"]),
+                fmt(row["steps_per_s"], ",.0f"),
+                fmt(row["compile_s"], ".2f"),
+                fmt(row["peak_mem_mb"], ".1f"),
+                fmt(row.get("grad_over_forward"), ".2f"),
+                fmt(row.get("speedup_vs_numpy"), ".1f"),
+            )
+        )
+    widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(header)]
+    out = ["  ".join(h.rjust(w) if i >= 2 else h.ljust(w) for i, (h, w) in enumerate(zip(header, widths)))]
+    out.append("  ".join("-" * w for w in widths))
+    for line in lines:
+        out.append("  ".join(c.rjust(w) if i >= 2 else c.ljust(w) for i, (c, w) in enumerate(zip(line, widths))))
+    return "\n".join(out)
+
+
+def _log(message: str) -> None:
+    print(f"bench: {message}", file=sys.stderr, flush=True)
+
+
+def run_bench(settings: Settings, log=_log) -> dict:
+    """Run every configuration of ``settings``; returns the report (the JSON document)."""
+    import jax
+
+    from jaxtrack.plants import tracked
+
+    started = time.perf_counter()
+    previous_x64 = bool(jax.config.jax_enable_x64)
+    if settings.dtype == "float64" and not previous_x64:
+        jax.config.update("jax_enable_x64", True)
+    try:
+        import jax.numpy as jnp
+
+        dtype = jnp.dtype(settings.dtype)
+        loop = build_loop()
+        params = base_params(dtype)
+        plant_state = tracked.rest_state(dtype=dtype)
+        target = reference_end_point(params.controller, settings.steps)
+        rows: list[dict] = []
+        for batch in settings.batches:
+            log(f"jax forward, batch {batch}, {settings.steps} steps")
+            forward = measure_jax(loop, params, plant_state, batch, settings.steps, dtype, "forward")
+            rows.append(forward)
+            if settings.grad:
+                log(f"jax grad, batch {batch}")
+                grad = measure_jax(loop, params, plant_state, batch, settings.steps, dtype, "grad", target)
+                grad["grad_over_forward"] = grad["seconds"] / forward["seconds"]
+                rows.append(grad)
+            if settings.numpy:
+                log(f"numpy forward, batch {batch}")
+                reference = measure_numpy(params, plant_state, batch, settings.steps, dtype)
+                forward["speedup_vs_numpy"] = forward["steps_per_s"] / reference["steps_per_s"]
+                rows.append(reference)
+    finally:
+        if settings.dtype == "float64" and not previous_x64:
+            jax.config.update("jax_enable_x64", False)
+    speedup = {row["batch"]: row["speedup_vs_numpy"] for row in rows if row.get("speedup_vs_numpy") is not None}
+    machine = machine_info()
+    machine["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return {
+        "machine": machine,
+        "config": {
+            "dtype": settings.dtype,
+            "steps": settings.steps,
+            "batches": list(settings.batches),
+            "quick": settings.quick,
+            "control_period_s": CONTROL_PERIOD,
+            "substeps": SUBSTEPS,
+            "surface": SURFACE,
+            "friction_range": list(FRICTION_RANGE),
+            "crawler_solver_iterations": tracked.CRAWLER_SOLVER_ITERATIONS,
+            "grad_wrt": ["controller.kp", "controller.ki"],
+            "timing": "best of repeats after one warm-up call, block_until_ready",
+            "memory": "jax: XLA memory_analysis (arguments + outputs + temporaries - aliased, all devices); "
+            "numpy: tracemalloc peak",
+        },
+        "results": rows,
+        "speedup_4096": speedup.get(TARGET_BATCH),
+        "speedup_target": SPEEDUP_TARGET,
+        "total_s": time.perf_counter() - started,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    """``jaxtrack bench``: measure, print the table, write JSON with ``--json``; returns the exit code."""
+    settings = settings_from_args(args)
+    if settings.json_path:
+        directory = os.path.dirname(os.path.abspath(settings.json_path))
+        if not os.path.isdir(directory):
+            raise ConfigError(f"--json: directory {directory!r} does not exist")
+    report = run_bench(settings)
+    machine = report["machine"]
+    print(
+        f"jaxtrack bench: {machine['processor']}, {machine['cpu_affinity'] or machine['cpu_count']} cores, "
+        f"{machine['device_count']} {machine['backend']} device(s), jax {machine['jax']}, {settings.dtype}, "
+        f"{settings.steps} control steps (T = {CONTROL_PERIOD * 1e3:g} ms, {SUBSTEPS} sub-steps) per rollout"
+    )
+    print(_format_table(report["results"]))
+    if report["speedup_4096"] is not None:
+        print(
+            f"speedup over NumPy at batch {TARGET_BATCH}: {report['speedup_4096']:.1f}x (target {SPEEDUP_TARGET:g}x); "
+            f"total {report['total_s']:.0f} s"
+        )
+    else:
+        print(f"total {report['total_s']:.0f} s")
+    if settings.json_path:
+        with open(settings.json_path, "w", encoding="utf-8") as handle:
+            json.dump(report, handle, indent=2)
+            handle.write("\n")
+        print(f"wrote {settings.json_path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m jaxtrack.bench``: the bench with its own parser."""
+    parser = argparse.ArgumentParser(prog="python -m jaxtrack.bench", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except ConfigError as error:
+        print(f"jaxtrack bench: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,201 @@
+"""``jaxtrack bench``: the NumPy reference is the same loop as the JAX one; options; the JSON report."""
+
+import argparse
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxtrack import bench, bench_numpy, engine, sensors
+from jaxtrack.controllers import crawler_velocity
+from jaxtrack.errors import ConfigError
+from jaxtrack.plants import tracked
+
+F64 = jnp.float64
+NO_NOISE = dict(gyro_noise_std=0.0, gyro_bias_std=0.0, accel_noise_std=0.0, accel_bias_std=0.0, camera_noise_std=0.0)
+
+
+def _friction_axes():
+    return tracked.TrackedParams(*([None] * len(tracked.TrackedParams._fields)))._replace(friction=0)
+
+
+def _random_states(batch, seed):
+    """Moving vehicles with moderate slip (crawler speeds within ±30 % of their ground speeds)."""
+    rng = np.random.default_rng(seed)
+    pose = rng.normal(0.0, 0.5, (batch, 3))
+    velocity = rng.normal(0.0, 0.2, (batch, 3)) * np.array([1.0, 0.1, 1.0])
+    ground = np.stack([velocity[:, 0] + 0.12 * velocity[:, 2], velocity[:, 0] - 0.12 * velocity[:, 2]], axis=-1)
+    speed = ground * (1.0 + rng.uniform(-0.3, 0.3, (batch, 2))) + rng.normal(0.0, 0.01, (batch, 2))
+    angle = rng.normal(0.0, 3.0, (batch, 2))
+    state = tracked.TrackedState(*(jnp.asarray(x, F64) for x in (pose, velocity, speed, angle)))
+    torque = jnp.asarray(rng.normal(0.0, 0.3, (batch, 2)), F64)
+    friction = jnp.asarray(rng.uniform(0.4, 0.6, batch), F64)
+    return state, torque, friction
+
+
+def test_plant_step_matches_jax():
+    batch, dt = 64, 0.0005
+    state, torque, friction = _random_states(batch, 0)
+    params = tracked.default_params("loose_sand", F64)._replace(friction=friction)
+    step = jax.jit(jax.vmap(tracked.step, in_axes=(_friction_axes(), 0, 0, None)))
+    jax_state, jax_output = step(params, state, torque, dt)
+    constants = bench_numpy.PlantConstants(params, np.float64)
+    np_state, np_output = bench_numpy.plant_step(
+        constants, bench_numpy.plant_state_from_tracked(state, batch, np.float64), np.asarray(torque), dt
+    )
+    np.testing.assert_allclose(np_state.pose, jax_state.pose, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(np_state.body_velocity, jax_state.body_velocity, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np_state.crawler_speed, jax_state.crawler_speed, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np_state.sprocket_angle, jax_state.sprocket_angle, rtol=0, atol=1e-13)
+    for name in tracked.TrackedOutput._fields:
+        np.testing.assert_allclose(
+            getattr(np_output, name), getattr(jax_output, name), rtol=1e-11, atol=1e-10, err_msg=name
+        )
+
+
+@pytest.mark.parametrize("at_rest", [False, True])
+def test_body_jacobian_matches_jacfwd(at_rest):
+    batch = 32
+    state, _, friction = _random_states(batch, 1)
+    velocity = jnp.zeros_like(state.body_velocity) if at_rest else state.body_velocity
+    force = jnp.asarray(np.random.default_rng(2).normal(0.0, 5.0, (batch, 2)), F64)
+    params = tracked.default_params("loose_sand", F64)._replace(friction=friction)
+
+    def accel(p, v, f):
+        return tracked._body_acceleration_under_force(p, v, f)
+
+    axes = (_friction_axes(), 0, 0)
+    expected_accel = jax.vmap(accel, in_axes=axes)(params, velocity, force)
+    expected_jac = jax.vmap(jax.jacfwd(accel, argnums=1), in_axes=axes)(params, velocity, force)
+    constants = bench_numpy.PlantConstants(params, np.float64)
+    v = np.asarray(velocity)
+    got_accel, got_jac = bench_numpy.body_acceleration_and_jacobian(constants, v[:, 0], v[:, 1], v[:, 2], np.asarray(force))
+    got_jac = np.stack([np.stack(row, axis=-1) for row in got_jac], axis=-2)
+    scale = np.max(np.abs(expected_jac))
+    np.testing.assert_allclose(np.stack(got_accel, axis=-1), expected_accel, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(got_jac, expected_jac, rtol=0, atol=1e-13 * scale)
+
+
+def test_numpy_loop_is_the_jax_loop():
+    """Noise off, float64: 300 control steps (0.9 s, a turn from 0.45 s to 0.75 s, per-rollout friction) of the NumPy
+    loop reproduce the engine's rollout to rounding, pose by pose, with identical encoder counts."""
+    batch, steps = 4, 300
+    loop = bench.build_loop()
+    params = engine.LoopParams(
+        tracked.default_params(bench.SURFACE, F64),
+        sensors.default_params(F64, **NO_NOISE),
+        crawler_velocity.default_params(F64, ramp_time=0.3, turn_start=0.45, turn_end=0.75, yaw_rate=1.0),
+    )
+    friction = jnp.asarray(bench.draw_friction(batch), F64)
+    params = params._replace(plant=params.plant._replace(friction=friction))
+    start = tracked.rest_state(dtype=F64)
+    keys = jax.random.split(jax.random.PRNGKey(3), batch)
+
+    @jax.jit
+    def jax_rollout(params, keys):
+        return engine.batch_rollout(loop, params, start, keys, steps, params_axes=bench.params_axes(), state_axes=None)
+
+    final, record = jax_rollout(params, keys)
+    np_final, np_poses = bench_numpy.rollout(
+        params, start, batch, steps, control_period=bench.CONTROL_PERIOD, substeps=bench.SUBSTEPS,
+        dtype=np.float64, record=True,
+    )
+    jax_poses = np.concatenate([np.swapaxes(np.asarray(record.plant.pose), 0, 1), np.asarray(final.plant.pose)[None]])
+    assert np.min(np.abs(jax_poses[-1, :, 2])) > 0.05  # the vehicles did turn
+    assert np.min(jax_poses[-1, :, 0]) > 0.1  # and drove
+    np.testing.assert_allclose(np_poses, jax_poses, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(np_final.controller.previous_angle, np.asarray(final.controller.previous_angle))
+    np.testing.assert_allclose(np_final.plant.crawler_speed, final.plant.crawler_speed, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np_final.controller.integral, final.controller.integral, rtol=0, atol=1e-9)
+    for name in tracked.TrackedOutput._fields:
+        np.testing.assert_allclose(
+            getattr(np_final.plant_output, name), getattr(final.plant_output, name), rtol=1e-9, atol=1e-8
+        )
+
+
+def _args(**kwargs):
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    argv = []
+    for key, value in kwargs.items():
+        flag = "--" + key.replace("_", "-")
+        argv += [flag] if value is True else [flag, str(value)]
+    return parser.parse_args(argv)
+
+
+@pytest.mark.parametrize(
+    "options, option",
+    [
+        (dict(batches="0"), "--batches"),
+        (dict(batches="64,-3"), "--batches"),
+        (dict(batches="1,,2"), "--batches"),
+        (dict(batches="a"), "--batches"),
+        (dict(batches=str(bench.MAX_BATCH + 1)), "--batches"),
+        (dict(steps="0"), "--steps"),
+        (dict(steps="-5"), "--steps"),
+        (dict(steps="ten"), "--steps"),
+    ],
+)
+def test_bad_options_raise_config_error(options, option):
+    with pytest.raises(ConfigError) as error:
+        bench.run(_args(**options))
+    message = str(error.value)
+    assert message.startswith(option) and "[1, " in message and "\n" not in message
+
+
+def test_settings_defaults_and_quick():
+    assert bench.settings_from_args(_args()).batches == (1, 64, 1024, 4096, 16384)
+    quick = bench.settings_from_args(_args(quick=True))
+    assert quick.batches == bench.QUICK_BATCHES and quick.steps == bench.QUICK_STEPS
+    explicit = bench.settings_from_args(_args(quick=True, batches="8,2", steps=7, no_grad=True))
+    assert explicit.batches == (8, 2) and explicit.steps == 7 and not explicit.grad and explicit.numpy
+
+
+def test_cli_bad_option_is_one_line_exit_2(capsys):
+    from jaxtrack import cli
+
+    assert cli.main(["bench", "--steps", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--steps" in err
+    assert bench.main(["--batches", "0"]) == 2
+
+
+def test_run_writes_json(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(bench, "MIN_TIMED_S", 0.0)
+    path = tmp_path / "bench.json"
+    assert bench.run(_args(batches="1,2", steps=3, json=path)) == 0
+    table = capsys.readouterr().out
+    assert "numpy" in table and "grad" in table and "steps/s" in table
+    report = json.loads(path.read_text())
+    assert set(report) >= {"machine", "config", "results", "speedup_4096"}
+    assert report["speedup_4096"] is None  # batch 4096 not measured
+    assert {"cpu_count", "platform", "jax", "devices", "device_count"} <= set(report["machine"])
+    rows = report["results"]
+    assert [(r["impl"], r["mode"], r["batch"]) for r in rows] == [
+        ("jax", "forward", 1), ("jax", "grad", 1), ("numpy", "forward", 1),
+        ("jax", "forward", 2), ("jax", "grad", 2), ("numpy", "forward", 2),
+    ]
+    for row in rows:
+        assert row["steps_per_s"] > 0 and row["peak_mem_mb"] >= 0 and row["steps"] == 3
+    forward2 = rows[3]
+    assert forward2["sharded"] == (jax.local_device_count() > 1) and forward2["speedup_vs_numpy"] > 0
+    assert rows[1]["grad_over_forward"] > 0 and all(np.isfinite(rows[1]["grad"]))
+    assert rows[0]["compile_s"] > 0
+    # The JAX and NumPy loops drove the same distance (noise changes it by far less than 1 %).
+    np.testing.assert_allclose(rows[3]["mean_final_x"], rows[5]["mean_final_x"], rtol=1e-2)
+
+
+def test_timed_forward_does_not_materialise_the_record():
+    """The timed function returns the final state only: XLA drops the per-tick record, so the executable's
+    temporary memory does not grow with the number of steps."""
+    loop, params = bench.build_loop(), bench.base_params(jnp.float32)
+    start = tracked.rest_state(dtype=jnp.float32)
+    friction, keys, _ = bench._inputs(64, jnp.float32)
+    temps = []
+    for steps in (10, 200):
+        compiled = jax.jit(bench.forward_function(loop, params, start, steps)).lower(friction, keys).compile()
+        temps.append(bench._temp_bytes(compiled))
+    # A 200-step record of 64 rollouts would be > 64 * 200 * 40 floats (2 MB).
+    assert temps[1] <= temps[0] + 64 * 1024
