@@ -43,7 +43,7 @@ from typing import Any
 from jaxtrack.errors import ConfigError
 
 DEFAULT_BATCHES = (1, 64, 1024, 4096, 16384)
-QUICK_BATCHES = (1, 64, 1024, 4096)
+QUICK_BATCHES = (1, 64, 4096)
 DEFAULT_STEPS = 100
 QUICK_STEPS = 20
 MAX_BATCH = 1 << 20
@@ -415,6 +415,7 @@ def machine_info() -> dict:
         "devices": [str(device) for device in jax.local_devices()],
         "device_count": jax.local_device_count(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
     }
 
 
@@ -456,6 +457,9 @@ def run_bench(settings: Settings, log=_log) -> dict:
     from jaxtrack.plants import tracked
 
     started = time.perf_counter()
+    load_start = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    if load_start and load_start[0] > 0.5:
+        log(f"load average {load_start[0]:.2f} before the start: other processes share the CPU, timings will be low")
     previous_x64 = bool(jax.config.jax_enable_x64)
     if settings.dtype == "float64" and not previous_x64:
         jax.config.update("jax_enable_x64", True)
@@ -488,6 +492,7 @@ def run_bench(settings: Settings, log=_log) -> dict:
     speedup = {row["batch"]: row["speedup_vs_numpy"] for row in rows if row.get("speedup_vs_numpy") is not None}
     machine = machine_info()
     machine["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    machine["load_average_start"] = load_start
     return {
         "machine": machine,
         "config": {
@@ -521,10 +526,12 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--json: directory {directory!r} does not exist")
     report = run_bench(settings)
     machine = report["machine"]
+    load = machine.get("load_average_start")
     print(
         f"jaxtrack bench: {machine['processor']}, {machine['cpu_affinity'] or machine['cpu_count']} cores, "
         f"{machine['device_count']} {machine['backend']} device(s), jax {machine['jax']}, {settings.dtype}, "
         f"{settings.steps} control steps (T = {CONTROL_PERIOD * 1e3:g} ms, {SUBSTEPS} sub-steps) per rollout"
+        + (f", load average {load[0]:.2f} at the start" if load else "")
     )
     print(_format_table(report["results"]))
     if report["speedup_4096"] is not None:

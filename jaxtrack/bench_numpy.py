@@ -205,20 +205,30 @@ def driving_forces(c: PlantConstants, speed, ground, derivative: bool = False):
 
 def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, applied_force, dt):
     """Backward-Euler crawler speeds (B, 2): the bracketed, safeguarded Newton iteration of
-    ``jaxtrack.plants.tracked._solve_crawler_speed`` with the same bracket, guess and iteration count."""
+    ``jaxtrack.plants.tracked._solve_crawler_speed``: the same bracket, narrowed by the residual's sign at the same
+    kinks, the same start on the side of monotone convergence, the same iteration count and bisection rule."""
     mass = c.crawler_mass_2
+
+    def residual(speed, derivative=False):
+        force, _, d_force = driving_forces(c, speed, ground, derivative)
+        value = mass * (speed - crawler_speed) / dt - applied_force + force
+        return value, (mass / dt + d_force if derivative else None)
+
     low = crawler_speed + dt * (applied_force - c.bound_2) / mass
     high = crawler_speed + dt * (applied_force + c.bound_2) / mass
-    speed = np.clip(crawler_speed, low, high)
-    inertia = mass / dt
+    reach = np.maximum(np.abs(ground), c.floor_2)
+    for kink in (-reach, reach, ground - reach, ground + reach, ground):
+        value, _ = residual(kink)
+        low = np.where((value <= 0) & (kink > low), kink, low)
+        high = np.where((value >= 0) & (kink < high), kink, high)
+    speed = np.where(value <= 0, low, high)  # value = r(v_g): the root is on the concave side when <= 0
     for _ in range(CRAWLER_SOLVER_ITERATIONS):
-        force, _, d_force = driving_forces(c, speed, ground, derivative=True)
-        value = inertia * (speed - crawler_speed) - applied_force + force
-        slope = inertia + d_force
+        value, slope = residual(speed, derivative=True)
         low = np.where(value <= 0, speed, low)
         high = np.where(value >= 0, speed, high)
-        candidate = speed - value / slope
-        inside = (candidate >= low) & (candidate <= high)
+        step = value / slope
+        candidate = speed - step
+        inside = (candidate >= low) & (candidate <= high) & (np.abs(step) < high - low)
         speed = np.where(inside, candidate, 0.5 * (low + high))
     return speed
 

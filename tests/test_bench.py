@@ -21,23 +21,27 @@ def _friction_axes():
     return tracked.TrackedParams(*([None] * len(tracked.TrackedParams._fields)))._replace(friction=0)
 
 
-def _random_states(batch, seed):
-    """Moving vehicles with moderate slip (crawler speeds within ±30 % of their ground speeds)."""
+def _random_states(batch, seed, harsh=False):
+    """Moving vehicles with moderate slip (crawler speeds within ±30 % of their ground speeds) or, ``harsh``,
+    crawler speeds independent of the ground speeds (reversing tracks, full slide) and larger torques."""
     rng = np.random.default_rng(seed)
     pose = rng.normal(0.0, 0.5, (batch, 3))
     velocity = rng.normal(0.0, 0.2, (batch, 3)) * np.array([1.0, 0.1, 1.0])
     ground = np.stack([velocity[:, 0] + 0.12 * velocity[:, 2], velocity[:, 0] - 0.12 * velocity[:, 2]], axis=-1)
     speed = ground * (1.0 + rng.uniform(-0.3, 0.3, (batch, 2))) + rng.normal(0.0, 0.01, (batch, 2))
+    if harsh:
+        speed = rng.normal(0.1, 0.1, (batch, 2))
     angle = rng.normal(0.0, 3.0, (batch, 2))
     state = tracked.TrackedState(*(jnp.asarray(x, F64) for x in (pose, velocity, speed, angle)))
-    torque = jnp.asarray(rng.normal(0.0, 0.3, (batch, 2)), F64)
+    torque = jnp.asarray(rng.normal(0.0, 0.5 if harsh else 0.3, (batch, 2)), F64)
     friction = jnp.asarray(rng.uniform(0.4, 0.6, batch), F64)
     return state, torque, friction
 
 
-def test_plant_step_matches_jax():
+@pytest.mark.parametrize("harsh", [False, True])
+def test_plant_step_matches_jax(harsh):
     batch, dt = 64, 0.0005
-    state, torque, friction = _random_states(batch, 0)
+    state, torque, friction = _random_states(batch, 0, harsh)
     params = tracked.default_params("loose_sand", F64)._replace(friction=friction)
     step = jax.jit(jax.vmap(tracked.step, in_axes=(_friction_axes(), 0, 0, None)))
     jax_state, jax_output = step(params, state, torque, dt)
