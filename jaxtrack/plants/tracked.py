@@ -50,10 +50,13 @@ One step of length h is
 
 1. crawler speeds, backward Euler with the ground speeds frozen at the start of the step:
    J_c (v⁺ − v)/h = τ/R − F(v⁺, v_g). The residual is strictly increasing in v⁺ and |F| ≤ N μ, so its unique
-   root lies in v + h(τ/R ∓ N μ)/J_c; it is found by a bracketed, safeguarded Newton iteration and differentiated
-   by the implicit-function theorem (``jax.lax.custom_root``), not through the iterations;
-2. body velocities (v_x, v_y, φ̇), linearly implicit (Rosenbrock–)Euler with the new crawler speeds:
-   ν⁺ = ν + h (I − h ∂a/∂ν)⁻¹ a(ν), which is stable for the stiff traction and lateral-friction modes;
+   root lies in v + h(τ/R ∓ N μ)/J_c; it is found by a bracketed, safeguarded Newton iteration started on the
+   side of the root from which it converges monotonically (the residual is concave above v_g, convex below), and
+   differentiated by the implicit-function theorem (``jax.lax.custom_root``), not through the iterations;
+2. body velocities (v_x, v_y, φ̇), linearly implicit (Rosenbrock–)Euler under the driving forces F(v⁺, v_g) of
+   step 1, so that the body receives exactly the reaction the crawler solve balanced:
+   ν⁺ = ν + h (I − h ∂a/∂ν)⁻¹ a(ν), which is stable for the stiff lateral-friction and turning modes (the stiff
+   traction mode is absorbed by the implicit crawler solve);
 3. pose with the new velocities at the mid-step heading; sprocket angles with the new crawler speeds.
 
 The scheme is first order; ``tests/test_tracked_plant.py`` shows its convergence against SciPy's Radau on
@@ -286,6 +289,12 @@ def body_acceleration(params: TrackedParams, body_velocity, crawler_speed):
     """(3,) [m/s², m/s², rad/s²] (v̇_x, v̇_y, φ̈) of eqs. (5)–(7) with the rotating-frame terms."""
     ground_speed = crawler_ground_speed(params, body_velocity)
     force, _ = driving_forces(params, crawler_speed, ground_speed)
+    return _body_acceleration_under_force(params, body_velocity, force)
+
+
+def _body_acceleration_under_force(params: TrackedParams, body_velocity, force):
+    """(3,) body accelerations of eqs. (5)–(7) under given driving forces (2,) [N] (the stepper's reaction force)."""
+    ground_speed = crawler_ground_speed(params, body_velocity)
     resistance = params.rolling_resistance * normal_forces(params) * jnp.tanh(
         ground_speed / params.sliding_velocity_scale
     )
@@ -344,18 +353,33 @@ def _solve_crawler_speed(params: TrackedParams, crawler_speed, ground_speed, app
         force, _ = driving_forces(params, speed, ground_speed)
         return mass * (speed - crawler_speed) / dt - applied_force + force
 
-    def solve(residual_fn, guess):
+    def solve(residual_fn, _initial_guess):
         low = crawler_speed + dt * (applied_force - traction_bound) / mass
         high = crawler_speed + dt * (applied_force + traction_bound) / mass
-        guess = jnp.clip(guess, low, high)
+        # Start Newton on the side from which it converges monotonically. λ(v⁺) is non-decreasing, concave for
+        # v⁺ ≥ v_g and convex for v⁺ ≤ v_g (its kinks, |v⁺| = m and the clip at v⁺ = v_g ± m with
+        # m = max(|v_g|, ε), all bend that way), and f is concave for λ ≥ 0 and odd, so the residual is concave
+        # above v_g and convex below. Newton from a point with r ≤ 0 on the concave side (r ≥ 0 on the convex side)
+        # never overshoots the root. Started on the other side, it jumps across the steep traction sigmoid from one
+        # flat end to the other and can cycle. The residual is increasing, so its sign at v_g and at the kinks
+        # tells on which side of each the root lies and narrows the bracket (fewer iterations).
+        reach = jnp.maximum(jnp.abs(ground_speed), params.slip_velocity_floor)
+        for kink in (-reach, reach, ground_speed - reach, ground_speed + reach, ground_speed):
+            value = residual_fn(kink)
+            low = jnp.where((value <= 0) & (kink > low), kink, low)
+            high = jnp.where((value >= 0) & (kink < high), kink, high)
+        # ``value`` is r(v_g) here (last point): the root lies on the concave side when it is <= 0.
+        guess = jnp.where(value <= 0, low, high)
 
         def newton(_, carry):
             speed, low, high = carry
             value, slope = jax.jvp(residual_fn, (speed,), (jnp.ones_like(speed),))
             low = jnp.where(value <= 0, speed, low)
             high = jnp.where(value >= 0, speed, high)
-            candidate = speed - value / slope
-            inside = (candidate >= low) & (candidate <= high)
+            step = value / slope
+            candidate = speed - step
+            # A step spanning the whole bracket lands on the other end, already evaluated: a 2-cycle; bisect.
+            inside = (candidate >= low) & (candidate <= high) & (jnp.abs(step) < high - low)
             speed = jnp.where(inside, candidate, 0.5 * (low + high))
             return speed, low, high
 
@@ -391,8 +415,10 @@ def step(params: TrackedParams, state: TrackedState, torque, dt) -> tuple[Tracke
     crawler_speed = _solve_crawler_speed(params, state.crawler_speed, ground_speed, applied_force, dt)
     driving_force, slip = driving_forces(params, crawler_speed, ground_speed)
 
+    # The body receives exactly the driving force the crawler solve balanced (action = reaction within the step);
+    # re-evaluating F_dr at the new body velocity instead would create a momentum error of (∂F/∂v_g) a h per step.
     def acceleration(velocity):
-        return body_acceleration(params, velocity, crawler_speed)
+        return _body_acceleration_under_force(params, velocity, driving_force)
 
     velocity = state.body_velocity
     accel, jacobian = acceleration(velocity), jax.jacfwd(acceleration)(velocity)

@@ -1,0 +1,406 @@
+"""The closed-loop engine: sub-step convergence of a 5 s closed loop, batching (vmap over any leaf) against single
+rollouts, jit vs eager, no retracing, gradients through the closed loop against finite differences and forward
+mode, and the loop's evaluation order. Float64 (conftest) unless a test says float32."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.tree_util import keystr, tree_flatten_with_path
+
+from jaxtrack import engine, sensors
+from jaxtrack.controllers import crawler_velocity
+from jaxtrack.errors import ParameterError
+from jaxtrack.plants import tracked
+
+F64 = jnp.float64
+PERIOD = 0.003  # [s]
+
+
+def make_loop(substeps=6, plant=None):
+    return engine.ClosedLoop(
+        plant or tracked.TrackedVehicle(),
+        sensors.TrackedSensors(),
+        crawler_velocity.CrawlerVelocityController(),
+        PERIOD,
+        substeps,
+    )
+
+
+def loop_params(dtype=F64, surface="carpet", **sensor_overrides):
+    return engine.LoopParams(
+        tracked.default_params(surface, dtype),
+        sensors.default_params(dtype, **sensor_overrides),
+        # The default reference (0.2 m/s after a 1 s ramp) with the turn moved into the first seconds.
+        crawler_velocity.default_params(dtype, turn_start=0.5, turn_end=3.5),
+    )
+
+
+def unbatched_axes(params):
+    """An in_axes pytree of None for every leaf of ``params``."""
+    return jax.tree.map(lambda _: None, params)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Sub-step convergence
+
+
+@pytest.mark.parametrize("surface", ["carpet", "concrete"])
+def test_halving_the_plant_substep_changes_a_5_s_closed_loop_by_less_than_1_mm(surface):
+    # Default sensors: noise on (same key for both runs) and the 3072-count encoder quantisation kept. The
+    # crawler velocity PI reads only the encoders, so the noise cannot amplify; the quantisation can: a ~1e-5 m
+    # difference in sprocket travel flips a count now and then (measured: 79 of 3334 readings differ between 6 and
+    # 12 sub-steps on carpet, 87 on concrete), each flip a 0.034 m/s step in the measured speed. The loop absorbs
+    # them: the pose differs by at most 5.1e-5 m (carpet) and 5.4e-5 m (concrete) over 5 s, the same as without
+    # quantisation (next test), so the flips do not amplify here. Before the body update used the crawler solve's
+    # own reaction force: 7.7e-4 m with 578 flips (carpet), 3.1e-3 m with 1339 flips (concrete).
+    num_steps = round(5.0 / PERIOD)
+    params = loop_params(surface=surface)
+    key = jax.random.PRNGKey(2024)
+    rest = tracked.rest_state(dtype=F64)
+    _, coarse = engine.rollout_jit(make_loop(6), params, rest, key, num_steps)
+    _, fine = engine.rollout_jit(make_loop(12), params, rest, key, num_steps)
+    coarse_pose, fine_pose = np.asarray(coarse.plant.pose), np.asarray(fine.plant.pose)
+    assert np.hypot(*coarse_pose[-1, :2]) > 0.5 and abs(coarse_pose[-1, 2]) > 0.5  # drove and turned
+    difference = np.hypot(*(coarse_pose[:, :2] - fine_pose[:, :2]).T)
+    assert difference.max() < 1e-3
+    flips = np.sum(np.asarray(coarse.measurement.encoder_angle) != np.asarray(fine.measurement.encoder_angle))
+    assert flips < 0.1 * 2 * num_steps  # quantisation flips stay occasional (measured 2.4–2.6 %)
+
+
+def test_substep_halving_without_quantisation_is_first_order_and_far_below_1_mm():
+    # Encoder resolution 2π/1e12 makes a flip a 1e-10 m/s speed step: the difference then measures the
+    # integrator alone and halves with the sub-step (measured 5.0e-5 m for 6 → 12, ratio 2.000 to 12 → 24).
+    num_steps = round(5.0 / PERIOD)
+    params = loop_params(counts_per_rev=1e12)
+    key, rest = jax.random.PRNGKey(0), tracked.rest_state(dtype=F64)
+    poses = [
+        np.asarray(engine.rollout_jit(make_loop(n), params, rest, key, num_steps)[1].plant.pose) for n in (6, 12, 24)
+    ]
+    first = np.max(np.hypot(*(poses[0][:, :2] - poses[1][:, :2]).T))
+    second = np.max(np.hypot(*(poses[1][:, :2] - poses[2][:, :2]).T))
+    assert first < 1e-4
+    assert 1.7 < first / second < 2.3, (first, second)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Batching
+
+
+def assert_trees_close(batched, single, index, rtol, context="", rtol_by_leaf=None):
+    """Leaf ``index`` of every batched leaf equals the single-rollout leaf: floats to ``rtol`` of the leaf's largest
+    magnitude, integers exactly. A leaf whose largest magnitude is below 1e-3 (SI units) is roundoff around an exact
+    zero (e.g. the lateral force while driving straight, ~1e-24 N) and is compared against that 1e-3 scale."""
+    for (path, b), s in zip(tree_flatten_with_path(batched)[0], jax.tree.leaves(single)):
+        name = keystr(path)
+        b, s = np.asarray(b[index]), np.asarray(s)
+        assert b.shape == s.shape and b.dtype == s.dtype, name
+        if b.dtype.kind != "f":
+            np.testing.assert_array_equal(b, s, err_msg=f"{context}{name}")
+            continue
+        scale = max(float(np.max(np.abs(s), initial=0.0)), 1e-3)
+        tolerance = next((t for suffix, t in (rtol_by_leaf or {}).items() if name.endswith(suffix)), rtol)
+        error = float(np.max(np.abs(b - s), initial=0.0)) / scale
+        assert error <= tolerance, f"{context}{name}: relative error {error:.3e} > {tolerance:g}"
+
+
+FRICTIONS = [0.4, 0.5, 0.6, 0.7]
+
+
+def friction_batch(dtype):
+    base = loop_params(dtype)
+    batched = base._replace(plant=base.plant._replace(friction=jnp.asarray(FRICTIONS, dtype)))
+    axes = unbatched_axes(base)._replace(plant=unbatched_axes(base.plant)._replace(friction=0))
+    return base, batched, axes
+
+
+def test_batch_rollout_over_friction_and_keys_matches_single_rollouts_float64():
+    base, batched, axes = friction_batch(F64)
+    keys = jax.random.split(jax.random.PRNGKey(0), len(FRICTIONS))
+    rest = tracked.rest_state(dtype=F64)
+    final, record = engine.batch_rollout_jit(make_loop(), batched, rest, keys, 200, params_axes=axes, state_axes=None)
+    assert record.plant.pose.shape == (len(FRICTIONS), 200, 3)
+    for i, friction in enumerate(FRICTIONS):
+        alone = engine.rollout_jit(
+            make_loop(),
+            base._replace(plant=base.plant._replace(friction=jnp.asarray(friction, F64))),
+            rest,
+            keys[i],
+            200,
+        )
+        assert_trees_close((final, record), alone, i, 1e-12, context=f"rollout {i}: ")  # measured 1.6e-14
+    # The rollouts really differ (friction and noise), so the comparison is not trivially satisfied.
+    assert not np.allclose(np.asarray(record.measurement.gyro[0]), np.asarray(record.measurement.gyro[1]))
+    assert not np.allclose(np.asarray(record.output.slip_ratio[0]), np.asarray(record.output.slip_ratio[3]))
+
+
+# Float32. Under vmap XLA reassociates some float32 arithmetic, so batched and single rollouts differ by rounding.
+# The state trajectory, controls and sensors agree to 1e-6 relative (measured ≤ 6.6e-7). Three derived outputs
+# are ill-conditioned by construction and get the tolerance their conditioning allows: the specific force (and the
+# accelerometer reading it) is the difference quotient (ν⁺ − ν)/h over a 0.5 ms sub-step, which turns one rounding
+# of |ν| ≈ 0.2 m/s into |ν| eps/h ≈ 5e-5 m/s², i.e. up to ~2e-4 of its 0.2 m/s² scale; the lateral force is
+# μ_t m g · tanh(·/v_s) with v_s = 0.01 m/s, which amplifies velocity rounding by |ν|/v_s ≈ 20. Measured: 1.5e-5,
+# 1.4e-5 and 1.0e-5; allowed 1e-4.
+FLOAT32_DERIVED = {"output.specific_force": 1e-4, ".measurement.accel": 1e-4, "output.lateral_force": 1e-4}
+
+
+def test_batch_rollout_over_friction_and_keys_matches_single_rollouts_float32():
+    base, batched, axes = friction_batch(jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(0), len(FRICTIONS))
+    rest = tracked.rest_state(dtype=jnp.float32)
+    final, record = engine.batch_rollout_jit(make_loop(), batched, rest, keys, 200, params_axes=axes, state_axes=None)
+    assert record.plant.pose.dtype == jnp.float32
+    for i, friction in enumerate(FRICTIONS):
+        single_params = base._replace(plant=base.plant._replace(friction=jnp.asarray(friction, jnp.float32)))
+        alone = engine.rollout_jit(make_loop(), single_params, rest, keys[i], 200)
+        np.testing.assert_array_equal(
+            np.asarray(record.measurement.encoder_angle[i]), np.asarray(alone[1].measurement.encoder_angle)
+        )
+        assert_trees_close((final, record), alone, i, 1e-6, context=f"rollout {i}: ", rtol_by_leaf=FLOAT32_DERIVED)
+
+
+def test_batch_over_initial_state_leaf_controller_leaf_and_key():
+    # One batch over three kinds of leaf at once: the initial pose (a state leaf), the PI gain (a controller
+    # parameter) and the key; everything else shared (in_axes None).
+    base = loop_params()
+    rest = tracked.rest_state(dtype=F64)
+    keys = jax.random.split(jax.random.PRNGKey(5), 3)
+    poses = jnp.asarray([[0.0, 0.0, 0.0], [1.0, -2.0, 0.5], [-3.0, 0.5, -1.0]], F64)
+    gains = jnp.asarray([1.0, 2.0, 4.0], F64)
+    batched = base._replace(controller=base.controller._replace(kp=gains))
+    params_axes = unbatched_axes(base)._replace(controller=unbatched_axes(base.controller)._replace(kp=0))
+    state_axes = tracked.TrackedState(0, None, None, None)
+    final, record = engine.batch_rollout_jit(
+        make_loop(), batched, rest._replace(pose=poses), keys, 120, params_axes=params_axes, state_axes=state_axes
+    )
+    for i in range(3):
+        single = base._replace(controller=base.controller._replace(kp=gains[i]))
+        alone = engine.rollout_jit(make_loop(), single, rest._replace(pose=poses[i]), keys[i], 120)
+        assert_trees_close((final, record), alone, i, 1e-12, context=f"rollout {i}: ")
+    # The batch members differ in each batched leaf's effect: start pose, control effort, noise.
+    assert np.all(np.asarray(record.plant.pose[:, 0, 0]) == np.asarray(poses[:, 0]))
+    assert not np.allclose(np.asarray(record.control[0]), np.asarray(record.control[2]))
+    assert np.all(np.asarray(record.measurement.gyro[0]) != np.asarray(record.measurement.gyro[1]))
+
+
+def test_jit_and_eager_rollouts_agree():
+    params = loop_params()
+    rest, key = tracked.rest_state(dtype=F64), jax.random.PRNGKey(8)
+    eager = engine.rollout(make_loop(), params, rest, key, 60)
+    jitted = engine.rollout_jit(make_loop(), params, rest, key, 60)
+    without_remat = engine.rollout_jit(make_loop(), params, rest, key, 60, remat=False)
+    batch = jax.tree.map(lambda x: x[None], params)
+    axes = jax.tree.map(lambda _: 0, params)
+    eager_batch = engine.batch_rollout(
+        make_loop(), batch, jax.tree.map(lambda x: x[None], rest), key[None], 60, params_axes=axes
+    )
+    jitted_batch = engine.batch_rollout_jit(
+        make_loop(), batch, jax.tree.map(lambda x: x[None], rest), key[None], 60, params_axes=axes
+    )
+    for other in (jitted, without_remat):
+        assert_trees_close(jax.tree.map(lambda x: x[None], other), eager, 0, 1e-12)
+    assert_trees_close(eager_batch, eager, 0, 1e-12)
+    assert_trees_close(jitted_batch, eager, 0, 1e-12)
+
+
+@dataclasses.dataclass(frozen=True)
+class TraceCountingVehicle(tracked.TrackedVehicle):
+    """The tracked plant, counting how often its step is traced (a Python side effect runs at trace time only)."""
+
+    def step(self, params, state, control, dt):
+        TRACES.append(1)
+        return super().step(params, state, control, dt)
+
+
+TRACES = []
+
+
+def test_second_call_with_same_shapes_does_not_retrace():
+    loop = make_loop(plant=TraceCountingVehicle())
+    _, batched, axes = friction_batch(F64)
+    rest = tracked.rest_state(dtype=F64)
+    keys = jax.random.split(jax.random.PRNGKey(0), len(FRICTIONS))
+    engine.batch_rollout_jit(loop, batched, rest, keys, 20, params_axes=axes, state_axes=None)
+    traces, cache = len(TRACES), engine.batch_rollout_jit._cache_size()
+    assert traces >= 1
+    # New values (frictions, keys, initial pose) with the same shapes and dtypes: no retrace, no new executable.
+    other = batched._replace(plant=batched.plant._replace(friction=batched.plant.friction + 0.1))
+    moved = rest._replace(pose=jnp.asarray([1.0, 2.0, 0.3], F64))
+    final, _ = engine.batch_rollout_jit(
+        loop, other, moved, jax.random.split(jax.random.PRNGKey(1), 4), 20, params_axes=axes, state_axes=None
+    )
+    jax.block_until_ready(final)
+    assert len(TRACES) == traces
+    assert engine.batch_rollout_jit._cache_size() == cache
+    # A different horizon is a different static argument and must retrace (the counter works).
+    engine.batch_rollout_jit(loop, other, moved, keys, 21, params_axes=axes, state_axes=None)
+    assert len(TRACES) > traces
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Gradients through the closed loop
+
+GRAD_STEPS = 100  # 0.3 s
+GRAD_PARAMS = engine.LoopParams(
+    tracked.default_params("carpet", F64),
+    sensors.default_params(F64),
+    crawler_velocity.default_params(F64, turn_start=0.1, turn_end=1.0),
+)
+
+
+GRAD_KEY = jax.random.PRNGKey(7)
+
+
+def closed_loop_cost(plant_params, params=GRAD_PARAMS, key=GRAD_KEY):
+    """Final position error to (0.05, 0.01) m squared, crawler travel R θ̄ − 0.1 m squared, and the mean x over
+    the rollout; also returns the encoder readings (to check that a perturbation flips no count)."""
+    final, record = engine.rollout(
+        make_loop(), params._replace(plant=plant_params), tracked.rest_state(dtype=F64), key, GRAD_STEPS
+    )
+    state = final.plant
+    travel = plant_params.sprocket_radius * jnp.mean(state.sprocket_angle)
+    cost = (
+        (state.pose[0] - 0.05) ** 2
+        + (state.pose[1] - 0.01) ** 2
+        + (travel - 0.1) ** 2
+        + jnp.mean(record.plant.pose[:, 0])
+    )
+    return cost, record.measurement.encoder_angle
+
+
+closed_loop_cost_jit = jax.jit(closed_loop_cost)
+closed_loop_gradient = jax.jit(jax.grad(lambda p: closed_loop_cost(p)[0]))
+
+
+@jax.jit
+def closed_loop_directional_derivative(plant_params, tangent):
+    return jax.jvp(lambda p: closed_loop_cost(p)[0], (plant_params,), (tangent,))[1]
+
+
+def test_closed_loop_gradient_matches_central_differences():
+    # Honest scope: the controller reads only the encoders, whose floor has zero derivative, so the gradient is the
+    # derivative with the encoder counts held — the plant's response to the parameter under the torques the
+    # counts produce. Central differences measure the same thing exactly when no count flips under the
+    # perturbation, which is asserted: the cost is piecewise smooth in the parameters (a flip is a jump).
+    plant = GRAD_PARAMS.plant
+    gradient = closed_loop_gradient(plant)
+    _, counts = closed_loop_cost_jit(plant)
+    for field in ("mass", "friction", "shear_modulus"):
+        value = float(getattr(plant, field))
+        step = 1e-5 * value
+        plus, plus_counts = closed_loop_cost_jit(plant._replace(**{field: jnp.asarray(value + step, F64)}))
+        minus, minus_counts = closed_loop_cost_jit(plant._replace(**{field: jnp.asarray(value - step, F64)}))
+        np.testing.assert_array_equal(np.asarray(plus_counts), np.asarray(counts), err_msg=f"{field}: a count flipped")
+        np.testing.assert_array_equal(np.asarray(minus_counts), np.asarray(counts), err_msg=f"{field}: a count flipped")
+        numeric = (float(plus) - float(minus)) / (2 * step)
+        analytic = float(getattr(gradient, field))
+        assert np.isfinite(analytic) and analytic != 0.0
+        assert abs(analytic - numeric) <= 1e-5 * abs(numeric), (field, analytic, numeric)  # measured ≤ 3e-9
+
+
+def test_closed_loop_forward_mode_agrees_with_reverse_mode():
+    plant = GRAD_PARAMS.plant
+    reverse = closed_loop_gradient(plant)
+    zero = jax.tree.map(jnp.zeros_like, plant)
+    for field in ("mass", "friction", "shear_modulus", "lateral_friction"):
+        forward = float(closed_loop_directional_derivative(plant, zero._replace(**{field: jnp.asarray(1.0, F64)})))
+        backward = float(getattr(reverse, field))
+        assert abs(forward - backward) <= 1e-10 * abs(forward), (field, forward, backward)  # measured ≤ 4e-15
+
+
+REVERSING_PARAMS = GRAD_PARAMS._replace(
+    controller=GRAD_PARAMS.controller._replace(speed=jnp.asarray(-0.2, F64), ramp_time=jnp.asarray(0.05, F64))
+)
+MOVING_FORWARD = tracked.TrackedState(
+    jnp.zeros(3, F64), jnp.asarray([0.3, 0.0, 0.0], F64), jnp.asarray([0.305, 0.305], F64), jnp.zeros(2, F64)
+)
+
+
+def reversing_cost(plant_params, controller_params, initial=MOVING_FORWARD):
+    params = REVERSING_PARAMS._replace(plant=plant_params, controller=controller_params)
+    final, record = engine.rollout(make_loop(), params, initial, jax.random.PRNGKey(3), GRAD_STEPS)
+    cost = jnp.mean(record.plant.pose[:, 0]) + jnp.sum(final.plant.crawler_speed**2) + final.plant.pose[1] ** 2
+    return cost, record
+
+
+reversing_cost_jit = jax.jit(reversing_cost)
+reversing_value_and_gradient = jax.jit(jax.value_and_grad(reversing_cost, argnums=(0, 1), has_aux=True))
+
+
+@pytest.mark.parametrize("start", ["rest", "moving forward, reference reversed"])
+def test_closed_loop_value_and_gradient_finite_from_rest_and_through_reversal(start):
+    # From rest (the first ticks sit exactly at zero speed and zero slip) the vehicle backs up to the −0.2 m/s
+    # reference; from 0.3 m/s forward the PI reverses the torques and the crawlers pass through zero speed.
+    initial = tracked.rest_state(dtype=F64) if start == "rest" else MOVING_FORWARD
+    (value, record), (plant_grad, controller_grad) = reversing_value_and_gradient(
+        REVERSING_PARAMS.plant, REVERSING_PARAMS.controller, initial
+    )
+    crawler = np.asarray(record.plant.crawler_speed)
+    if start == "rest":
+        assert np.all(crawler[0] == 0.0) and np.all(np.asarray(record.output.slip_ratio[0]) == 0.0)
+    else:
+        assert crawler[0].min() > 0.3
+    assert crawler[-1].max() < -0.1 and np.asarray(record.control).min() < -0.1
+    assert np.isfinite(float(value))
+    leaves = jax.tree.leaves((plant_grad, controller_grad))
+    assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in leaves)
+    assert float(plant_grad.mass) != 0.0 and float(controller_grad.kp) != 0.0
+    # The mass derivative still matches central differences (counts checked unchanged). The relative step is
+    # 1e-7 here: at 1e-6 one encoder count flips in the reversing run and the difference quotient jumps to +4.86
+    # against the smooth −0.102 — the piecewise smoothness the quantisation floor creates (measured agreement
+    # at 1e-7: 2e-9 reversing, 6e-9 from rest).
+    plant = REVERSING_PARAMS.plant
+    step = 1e-7 * float(plant.mass)
+    costs = []
+    for sign in (1, -1):
+        c, r = reversing_cost_jit(plant._replace(mass=plant.mass + sign * step), REVERSING_PARAMS.controller, initial)
+        np.testing.assert_array_equal(
+            np.asarray(r.measurement.encoder_angle), np.asarray(record.measurement.encoder_angle)
+        )
+        costs.append(float(c))
+    numeric = (costs[0] - costs[1]) / (2 * step)
+    assert abs(float(plant_grad.mass) - numeric) <= 1e-5 * abs(numeric)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Evaluation order and validation
+
+
+@jax.jit
+def replay(plant_params, state, torques):
+    def body(current, torque):
+        current, output = tracked.step(plant_params, current, torque, PERIOD / 6)
+        return current, (current, output)
+
+    return jax.lax.scan(body, state, torques)
+
+
+def test_record_evaluation_order_and_zero_order_hold():
+    params = loop_params()
+    rest = tracked.rest_state(dtype=F64)
+    final, record = engine.rollout_jit(make_loop(), params, rest, jax.random.PRNGKey(0), 50)
+    np.testing.assert_allclose(np.asarray(record.time), np.arange(50) * PERIOD, rtol=0, atol=1e-15)
+    for leaf, initial in zip(record.plant, rest):  # tick 0 records the initial state
+        np.testing.assert_array_equal(np.asarray(leaf[0]), np.asarray(initial))
+    # Replaying the recorded controls through the plant (6 sub-steps each, held) reproduces the recorded states,
+    # and the recorded output is the mean of the sub-step outputs.
+    final_state, (states, outputs) = replay(params.plant, rest, jnp.repeat(record.control, 6, axis=0))
+    np.testing.assert_allclose(
+        np.asarray(states.pose[5::6][:-1]), np.asarray(record.plant.pose[1:]), rtol=0, atol=1e-14
+    )
+    np.testing.assert_allclose(np.asarray(final_state.pose), np.asarray(final.plant.pose), rtol=0, atol=1e-14)
+    mean_slip = np.asarray(outputs.slip_ratio).reshape(50, 6, 2).mean(axis=1)
+    np.testing.assert_allclose(np.asarray(record.output.slip_ratio), mean_slip, rtol=0, atol=1e-14)
+    assert int(final.tick) == 50
+    assert float(np.abs(np.asarray(record.control)).max()) > 0.05  # the controller acted
+
+
+def test_closed_loop_rejects_bad_substeps_and_period():
+    with pytest.raises(ParameterError, match="substeps"):
+        make_loop(substeps=0)
+    with pytest.raises(ParameterError, match="control_period"):
+        engine.ClosedLoop(
+            tracked.TrackedVehicle(), sensors.TrackedSensors(), crawler_velocity.CrawlerVelocityController(), 0.0, 6
+        )

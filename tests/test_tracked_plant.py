@@ -1,0 +1,491 @@
+"""The tracked-vehicle plant (paper 1, Section II): the discrete stepper against SciPy's Radau on the continuous
+dynamics, its convergence order, symmetries, the implicit crawler solve, absence of chatter, gradients, and input
+validation. Float64 throughout (conftest) unless a test says float32.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from jaxtrack.errors import ParameterError
+from jaxtrack.plants import tracked
+
+F64 = jnp.float64
+HORIZON = 5.0  # [s], the horizon the accuracy requirement names
+
+
+@functools.partial(jax.jit, static_argnames="num_steps")
+def simulate(params, state, torque, dt, num_steps):
+    """``num_steps`` sub-steps of :func:`tracked.step` under a constant torque (2,); returns the final state."""
+
+    def body(current, _):
+        current, _ = tracked.step(params, current, torque, dt)
+        return current, None
+
+    final, _ = jax.lax.scan(body, state, None, length=num_steps)
+    return final
+
+
+@jax.jit
+def simulate_profile(params, state, torques, dt):
+    """Sub-steps under a torque profile (n, 2); returns the final state and the per-step states."""
+
+    def body(current, torque):
+        current, output = tracked.step(params, current, torque, dt)
+        return current, (current, output)
+
+    return jax.lax.scan(body, state, torques)
+
+
+def radau_reference(params, state, torque, horizon=HORIZON):
+    """Final state vector (10,) of solve_ivp(Radau, rtol 1e-9) on :func:`tracked.state_derivative`."""
+
+    def rhs(vector):
+        return tracked.state_to_vector(tracked.state_derivative(params, tracked.vector_to_state(vector), torque))
+
+    rhs_jit, jacobian = jax.jit(rhs), jax.jit(jax.jacfwd(rhs))
+    solution = solve_ivp(
+        lambda t, y: np.asarray(rhs_jit(y)),
+        (0.0, horizon),
+        np.asarray(tracked.state_to_vector(state)),
+        method="Radau",
+        rtol=1e-9,
+        atol=1e-12,
+        jac=lambda t, y: np.asarray(jacobian(y)),
+    )
+    assert solution.success, solution.message
+    return solution.y[:, -1]
+
+
+def position_error(params, state, torque, dt, reference):
+    final = simulate(params, state, jnp.asarray(torque, F64), dt, round(HORIZON / dt))
+    return float(np.hypot(*(np.asarray(final.pose[:2]) - reference[:2])))
+
+
+MOVING = tracked.TrackedState(
+    pose=jnp.asarray([0.3, -0.2, 0.4], F64),
+    body_velocity=jnp.asarray([0.25, 0.0, 0.1], F64),
+    crawler_speed=jnp.asarray([0.27, 0.24], F64),
+    sprocket_angle=jnp.asarray([1.0, 2.0], F64),
+)
+
+# Torques just above the motion resistance f_r m g/2 · R (carpet 0.065 N m, loose sand 0.13 N m per sprocket), so
+# the robot reaches 0.4–0.8 m/s in 5 s (the cruise speed of the experiments is 0.2 m/s); straight and turning
+# pairs, from rest (crossing the slip-regularisation region |v| < ε) and from a moving, turning state.
+RADAU_CASES = [
+    ("carpet", (0.075, 0.075), "rest"),
+    ("carpet", (0.09, 0.07), "rest"),
+    ("loose_sand", (0.15, 0.15), "rest"),
+    ("loose_sand", (0.16, 0.14), "rest"),
+    ("loose_sand", (0.14, 0.13), "moving"),
+]
+
+# Position error over 5 s against Radau, measured (float64, this scheme):
+#   dt       carpet .075/.075  carpet .09/.07  sand .15/.15  sand .16/.14
+#   1 ms        1.94e-4          1.96e-4         4.03e-4       4.03e-4
+#   0.5 ms      9.52e-5          9.55e-5         1.96e-4       1.96e-4     (engine default 3 ms / 6)
+#   0.25 ms     4.72e-5          4.72e-5         9.63e-5       9.63e-5
+#   0.125 ms    2.35e-5          2.34e-5         4.78e-5       4.78e-5
+# First order, dominated by the pose update with the end-of-step velocity: error ≈ dt·(v(T) − v(0))/2. The
+# 1e-4 m requirement therefore holds at the default 0.5 ms only for the slower runs; it is tested at 0.125 ms
+# (3 ms / 24), where it holds for every case with a factor 2 margin.
+ACCURATE_DT = 0.003 / 24
+
+
+@pytest.mark.parametrize("surface, torque, start", RADAU_CASES)
+def test_stepper_matches_radau_within_0p1_mm_over_5_s(surface, torque, start):
+    params = tracked.default_params(surface, F64)
+    state = tracked.rest_state(dtype=F64) if start == "rest" else MOVING
+    reference = radau_reference(params, state, jnp.asarray(torque, F64))
+    assert reference[0] > 0.3 + (0.3 if start == "moving" else 0.0)  # it did drive
+    error = position_error(params, state, torque, ACCURATE_DT, reference)
+    assert error < 1e-4, f"position error {error:.3e} m at dt = {ACCURATE_DT}"
+    # The rest of the state, at the same dt, within twice the measured first-order errors: heading ≤ 1.0e-6 rad,
+    # body velocity ≤ 1.9e-5 m/s, crawler speed ≤ 4.0e-5 m/s (the ground speed the crawler solve freezes lags by
+    # a·dt), belt travel R θ ≤ 1.5e-4 m (the crawler-speed error integrated).
+    final = tracked.state_to_vector(
+        simulate(params, state, jnp.asarray(torque, F64), ACCURATE_DT, round(HORIZON / ACCURATE_DT))
+    )
+    error = np.abs(np.asarray(final) - reference)
+    assert error[2] < 2e-6 and np.all(error[3:6] < 4e-5) and np.all(error[6:8] < 8e-5), error
+    assert np.all(0.05 * error[8:10] < 3e-4), error
+
+
+@pytest.mark.parametrize("surface, torque", [("carpet", (0.09, 0.07)), ("loose_sand", (0.15, 0.15))])
+def test_stepper_is_first_order_and_accurate_at_default_substep(surface, torque):
+    params = tracked.default_params(surface, F64)
+    state = tracked.rest_state(dtype=F64)
+    reference = radau_reference(params, state, jnp.asarray(torque, F64))
+    errors = [position_error(params, state, torque, dt, reference) for dt in (5e-4, 2.5e-4, 1.25e-4)]
+    ratios = [errors[0] / errors[1], errors[1] / errors[2]]
+    # Order 1: halving dt halves the error (measured 2.02–2.06, 2.01–2.03).
+    assert all(1.9 < r < 2.1 for r in ratios), (errors, ratios)
+    # At the engine default 0.5 ms the error stays at dt·Δv/2 (≤ 2e-4 m here over 2 m driven). Before the body
+    # update used the crawler solve's own reaction force, the split violated action = reaction by ∂F/∂v_g·a·h per
+    # step and this error was 0.25–0.30 m.
+    assert errors[0] < 2.5e-4, errors
+
+
+def test_pivot_turn_heading_converges_first_order():
+    params = tracked.default_params("carpet", F64)
+    torque = jnp.asarray([0.3, -0.3], F64)
+    state = tracked.rest_state(dtype=F64)
+    reference = radau_reference(params, state, torque)
+    assert reference[2] > 0.4  # it turned [rad]
+    errors = []
+    for dt in (5e-4, 2.5e-4, 1.25e-4):
+        final = simulate(params, state, torque, dt, round(HORIZON / dt))
+        assert float(np.hypot(*np.asarray(final.pose[:2]))) < 1e-12  # turning on the spot
+        errors.append(abs(float(final.pose[2]) - reference[2]))
+    assert 1.9 < errors[0] / errors[1] < 2.2 and 1.9 < errors[1] / errors[2] < 2.2, errors  # measured 2.09, 2.05
+    assert errors[0] < 1e-5  # [rad] (measured 7.2e-6)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Symmetries
+
+
+def test_equal_torques_drive_straight_without_yaw():
+    params = tracked.default_params("concrete", F64)
+    torques = jnp.tile(jnp.asarray([0.3, 0.3], F64), (2000, 1))
+    final, (states, _) = simulate_profile(params, tracked.rest_state(dtype=F64), torques, 5e-4)
+    assert float(final.pose[0]) > 0.5
+    # Both crawlers see bit-identical arithmetic and the lateral quadrature of tanh(0) is 0: exactly straight.
+    assert np.max(np.abs(np.asarray(states.pose[:, 1]))) < 1e-12
+    assert np.max(np.abs(np.asarray(states.pose[:, 2]))) < 1e-12
+    assert np.max(np.abs(np.asarray(states.body_velocity[:, 1:]))) < 1e-12
+    np.testing.assert_array_equal(np.asarray(states.crawler_speed[:, 0]), np.asarray(states.crawler_speed[:, 1]))
+
+
+@pytest.mark.parametrize("torque", [(0.3, 0.1), (0.5, -0.2), (0.12, 0.1)])
+def test_mirrored_torques_mirror_the_trajectory(torque):
+    params = tracked.default_params("carpet", F64)
+    n = 2000
+    forward = jnp.tile(jnp.asarray(torque, F64), (n, 1))
+    _, (states, _) = simulate_profile(params, tracked.rest_state(dtype=F64), forward, 5e-4)
+    _, (mirror, _) = simulate_profile(params, tracked.rest_state(dtype=F64), forward[:, ::-1], 5e-4)
+    assert abs(float(states.pose[-1, 2])) > 3e-3 and abs(float(states.pose[-1, 1])) > 1e-4  # it turned
+    pose, mirrored = np.asarray(states.pose), np.asarray(mirror.pose)
+    np.testing.assert_allclose(mirrored[:, 0], pose[:, 0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(mirrored[:, 1], -pose[:, 1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(mirrored[:, 2], -pose[:, 2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(mirror.body_velocity) * [1, -1, -1], np.asarray(states.body_velocity), atol=1e-12
+    )
+    np.testing.assert_allclose(np.asarray(mirror.crawler_speed)[:, ::-1], np.asarray(states.crawler_speed), atol=1e-12)
+
+
+def test_zero_torque_from_rest_stays_exactly_at_rest():
+    params = tracked.default_params("loose_sand", F64)
+    rest = tracked.rest_state(pose=(0.5, -1.0, 0.3), dtype=F64)
+    final, (_, outputs) = simulate_profile(params, rest, jnp.zeros((500, 2), F64), 5e-4)
+    for leaf, initial in zip(final, rest):
+        np.testing.assert_array_equal(np.asarray(leaf), np.asarray(initial))
+    for leaf in outputs:
+        assert np.all(np.asarray(leaf) == 0.0)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The implicit crawler solve and chatter
+
+
+def crawler_residual(params, state, torque, dt):
+    """|J_c (v⁺ − v)/dt − F_mt + F_dr(v⁺)| (2,) [N] of one step, from the step's own outputs."""
+    new_state, output = tracked.step(params, state, torque, dt)
+    mass = tracked.crawler_mass(params)
+    return jnp.abs(
+        mass * (new_state.crawler_speed - state.crawler_speed) / dt - output.motor_force + output.driving_force
+    )
+
+
+@jax.jit
+def batched_crawler_residual(params, states, torques, dt):
+    def one(state, torque):
+        return crawler_residual(params, state, torque, dt), tracked.step(params, state, torque, dt)[0].crawler_speed
+
+    return jax.vmap(one)(states, torques)
+
+
+def random_crawler_states(rng, count):
+    """States spanning 1e-6–5 m/s crawler speeds, ground speeds of the same and of the opposite sign (reversal),
+    exactly zero speeds, and torques up to beyond the saturation (1 N m)."""
+    scale = rng.choice([1e-6, 1e-3, 1e-2, 0.1, 1.0, 5.0], (count, 2))
+    crawler = scale * rng.standard_normal((count, 2))
+    same_sign = crawler * (1 + 0.3 * rng.standard_normal((count, 2)))
+    opposite = (
+        -np.sign(crawler) * np.abs(rng.standard_normal((count, 2))) * rng.choice([1e-3, 1e-2, 0.1, 1.0], (count, 2))
+    )
+    ground = np.where(rng.random((count, 2)) < 0.3, opposite, same_sign)
+    ground = np.where(rng.random((count, 2)) < 0.1, 0.0, ground)
+    crawler = np.where(rng.random((count, 2)) < 0.05, 0.0, crawler)
+    tread = 0.24
+    body = np.stack(
+        [(ground[:, 0] + ground[:, 1]) / 2, 0.01 * rng.standard_normal(count), (ground[:, 0] - ground[:, 1]) / tread], 1
+    )
+    states = tracked.TrackedState(
+        pose=jnp.zeros((count, 3), F64),
+        body_velocity=jnp.asarray(body, F64),
+        crawler_speed=jnp.asarray(crawler, F64),
+        sprocket_angle=jnp.zeros((count, 2), F64),
+    )
+    torques = jnp.asarray(rng.uniform(-1.2, 1.2, (count, 2)), F64)
+    return states, torques, ground
+
+
+@pytest.mark.parametrize("surface", ["concrete", "loose_sand"])
+@pytest.mark.parametrize("dt", [1e-5, 5e-4, 3e-3])
+def test_implicit_crawler_solve_residual_below_1e_9_newton(surface, dt):
+    params = tracked.default_params(surface, F64)
+    states, torques, ground = random_crawler_states(np.random.default_rng(42), 20000)
+    residual, new_speed = batched_crawler_residual(params, states, torques, dt)
+    new_speed = np.asarray(new_speed)
+    reversal = np.sign(new_speed) * np.sign(ground) < 0
+    near_zero = np.abs(new_speed) < params.slip_velocity_floor
+    assert reversal.sum() > 1000 and near_zero.sum() > 1000  # the sweep covers both hard regions
+    # Measured max 2e-13 N (before the bracket/start fix the safeguarded Newton 2-cycled, residuals up to 40 N).
+    assert float(jnp.max(residual)) < 1e-9
+
+
+def test_crawler_solve_does_not_cycle_across_the_traction_sigmoid():
+    # A decelerating crawler on a standing track (v_g = 0, F_mt beyond N μ): plain safeguarded Newton from the
+    # previous speed alternated forever between 0.258 and −11.57 m/s, both inside its bracket (residual 29 N).
+    params = tracked.default_params("carpet", F64)
+    state = tracked.TrackedState(
+        jnp.zeros(3, F64), jnp.zeros(3, F64), jnp.asarray([1.12, 1.1226966948356367], F64), jnp.zeros(2, F64)
+    )
+    torque = jnp.asarray([-0.84, -0.8415446287246908], F64)
+    residual, new_speed = batched_crawler_residual(params, jax.tree.map(lambda x: x[None], state), torque[None], 5e-4)
+    assert float(jnp.max(residual)) < 1e-9
+    assert np.all(np.asarray(new_speed) < 0) and np.all(np.asarray(new_speed) > -0.01)
+
+
+def chatter_amplitude(slip_velocity):
+    """Largest step-to-step alternation of the slip velocity s = v_c − v_g (n, 2) [m/s]: max over k of
+    min(|Δs_k|, |Δs_{k+1}|) where Δs_k Δs_{k+1} < 0 (zero when s is monotone between its genuine extrema)."""
+    delta = np.diff(slip_velocity, axis=0)
+    alternating = delta[1:] * delta[:-1] < 0
+    return float(np.max(np.where(alternating, np.minimum(np.abs(delta[1:]), np.abs(delta[:-1])), 0.0), initial=0.0))
+
+
+# Chatter threshold. An explicit scheme on the crawler mode (J_c = J_m/R² = 1.24 g against ≈ 1e4 N s/m of slip
+# stiffness at rest) chatters with amplitude of order dt N μ / J_c ≈ 5 m/s at dt = 0.5 ms (REFERENCE §1: "± several
+# m/s"). A smooth trajectory alternates only at genuine extrema of s, where |Δs| ≈ dt² |s̈| / 2, and the crawler
+# speeds of these runs vary by ≤ 1e-2 m/s per sub-step. 1e-5 m/s is 1e-6 of the chatter scale and 1e-3 of one
+# encoder count per control period (R 2π/3072/3 ms = 0.034 m/s); measured ≤ 7e-7 m/s.
+CHATTER_THRESHOLD = 1e-5
+
+
+@pytest.mark.parametrize("surface", ["concrete", "carpet"])
+@pytest.mark.parametrize("torque", [(0.3, 0.3), (0.5, 0.2), (1.0, 1.0), (0.3, -0.3)])
+def test_no_chatter_in_crawler_slip_at_paper_parameters(surface, torque):
+    params = tracked.default_params(surface, F64)  # Table 2: m = 5.3 kg, J_m = 3.1e-6 kg m², R = 0.05 m, W = 0.24 m
+    torques = jnp.tile(jnp.asarray(torque, F64), (2000, 1))
+    _, (states, _) = simulate_profile(params, tracked.rest_state(dtype=F64), torques, 5e-4)
+    ground = jax.vmap(tracked.crawler_ground_speed, in_axes=(None, 0))(params, states.body_velocity)
+    slip_velocity = np.asarray(states.crawler_speed - ground)
+    assert chatter_amplitude(slip_velocity) < CHATTER_THRESHOLD
+    assert np.all(np.isfinite(slip_velocity))
+
+
+def test_chatter_metric_detects_explicit_euler_chatter():
+    # The metric is not vacuous: explicit Euler on the same crawler equation (ground speed frozen at 0.1 m/s) at
+    # the engine sub-step chatters far above the threshold.
+    params = tracked.default_params("concrete", F64)
+    mass, ground, dt = tracked.crawler_mass(params), jnp.asarray([0.1, 0.1], F64), 5e-4
+    applied = tracked.motor_force(params, jnp.asarray([0.3, 0.3], F64))
+
+    def explicit(speed, _):
+        force, _ = tracked.driving_forces(params, speed, ground)
+        speed = speed + dt * (applied - force) / mass
+        return speed, speed
+
+    _, speeds = jax.lax.scan(explicit, jnp.asarray([0.1, 0.1], F64), None, length=200)
+    assert chatter_amplitude(np.asarray(speeds - ground)) > 1e3 * CHATTER_THRESHOLD
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Gradients (open loop; the closed-loop ones are in test_engine.py)
+
+DT = 5e-4
+STEPS = 600  # 0.3 s
+TIME = np.arange(STEPS) * DT
+REVERSING = jnp.asarray(np.stack([np.where(TIME < 0.1, 0.3, -0.3), np.where(TIME < 0.1, 0.25, -0.35)], 1), F64)
+# A 10 ms torque pulse beyond the traction limit (F_mt = 18–19 N > N μ f(L/K) = 14.7 N on carpet) spins the
+# crawlers backwards (to −35 m/s) while the vehicle still rolls forwards: crawler and ground speeds of opposite
+# sign, full slip |λ| = 1, for ~30 sub-steps; then −0.3 N m, and the crawlers re-grip.
+REVERSING_SPIN = jnp.asarray(
+    np.stack(
+        [
+            np.where(TIME < 0.1, 0.3, np.where(TIME < 0.11, -0.9, -0.3)),
+            np.where(TIME < 0.1, 0.25, np.where(TIME < 0.11, -0.95, -0.35)),
+        ],
+        1,
+    ),
+    F64,
+)
+TURNING = jnp.asarray(np.tile([0.15, 0.1], (STEPS, 1)), F64)
+
+
+def open_loop_cost(params, torques, state):
+    """Squared final position error to (0.05, 0.01) m plus squared crawler travel error R θ̄ − 0.1 m (the travel
+    term carries the slip, i.e. μ and K; without it their gradients are tiny because the traction is quasi-static)."""
+    final, _ = simulate_profile(params, state, torques, DT)
+    travel = params.sprocket_radius * jnp.mean(final.sprocket_angle)
+    return (final.pose[0] - 0.05) ** 2 + (final.pose[1] - 0.01) ** 2 + (travel - 0.1) ** 2
+
+
+open_loop_cost_jit = jax.jit(open_loop_cost)
+open_loop_gradient = jax.jit(jax.grad(open_loop_cost))
+
+
+@jax.jit
+def open_loop_directional_derivative(params, torques, state, tangent):
+    return jax.jvp(lambda p: open_loop_cost(p, torques, state), (params,), (tangent,))[1]
+
+
+def central_difference(cost, params, field, relative_step):
+    value = float(getattr(params, field))
+    step = relative_step * value
+    plus = cost(params._replace(**{field: jnp.asarray(value + step, F64)}))
+    minus = cost(params._replace(**{field: jnp.asarray(value - step, F64)}))
+    return (float(plus) - float(minus)) / (2 * step)
+
+
+@pytest.mark.parametrize("profile", ["turning", "reversing", "reversing_spin"])
+def test_open_loop_gradient_matches_central_differences(profile):
+    torques = {"turning": TURNING, "reversing": REVERSING, "reversing_spin": REVERSING_SPIN}[profile]
+    params = tracked.default_params("carpet", F64)
+    rest = tracked.rest_state(dtype=F64)
+    _, (states, outputs) = simulate_profile(params, rest, torques, DT)
+    crawler = np.asarray(states.crawler_speed)
+    ground = np.asarray(jax.vmap(tracked.crawler_ground_speed, in_axes=(None, 0))(params, states.body_velocity))
+    if profile != "turning":  # crawlers and vehicle really reverse, through zero speed
+        assert crawler.max() > 0.1 and crawler[-1].max() < -0.1 and ground[-1].max() < -0.1
+    if profile == "reversing_spin":  # and through opposite-sign crawler/ground speeds at full slip
+        opposite = (crawler * ground < 0) & (np.maximum(np.abs(crawler), np.abs(ground)) > params.slip_velocity_floor)
+        assert opposite.sum() > 20 and np.asarray(outputs.slip_ratio).min() == -1.0
+    gradient = open_loop_gradient(params, torques, rest)
+    for field in ("mass", "friction", "shear_modulus"):
+        analytic = float(getattr(gradient, field))
+        assert np.isfinite(analytic) and analytic != 0.0
+        # Relative step 1e-5: truncation ~1e-10, roundoff ~1e-11 (measured agreement 5e-11 – 3e-8).
+        numeric = central_difference(lambda p: open_loop_cost_jit(p, torques, rest), params, field, 1e-5)
+        assert abs(analytic - numeric) <= 1e-5 * abs(numeric), (field, analytic, numeric)
+
+
+def test_open_loop_forward_mode_agrees_with_reverse_mode():
+    params = tracked.default_params("loose_sand", F64)
+    rest = tracked.rest_state(dtype=F64)
+    reverse = open_loop_gradient(params, REVERSING_SPIN, rest)
+    zero = jax.tree.map(jnp.zeros_like, params)
+    for field in ("mass", "friction", "shear_modulus", "motor_inertia", "lateral_friction"):
+        tangent = zero._replace(**{field: jnp.asarray(1.0, F64)})
+        forward = float(open_loop_directional_derivative(params, REVERSING_SPIN, rest, tangent))
+        backward = float(getattr(reverse, field))
+        assert np.isfinite(forward) and forward != 0.0
+        # Same linearisation, different accumulation order (measured agreement ≤ 1e-13).
+        assert abs(forward - backward) <= 1e-10 * abs(forward), field
+
+
+@jax.jit
+def step_value_and_gradient(params, state, torque):
+    def cost(p, s, u):
+        new_state, output = tracked.step(p, s, u, DT)
+        weights = jnp.arange(1.0, 11.0, dtype=F64)
+        return jnp.sum(weights * tracked.state_to_vector(new_state)) + jnp.sum(output.driving_force + output.slip_ratio)
+
+    return jax.value_and_grad(cost, argnums=(0, 1, 2))(params, state, torque)
+
+
+def test_step_value_and_gradient_finite_at_rest_at_zero_slip_and_on_reversal():
+    params = tracked.default_params("concrete", F64)
+    cases = {
+        "rest": tracked.rest_state(dtype=F64),
+        "zero slip": tracked.TrackedState(
+            jnp.zeros(3, F64), jnp.asarray([0.2, 0.0, 0.5], F64), jnp.asarray([0.26, 0.14], F64), jnp.zeros(2, F64)
+        ),
+        "zero slip at zero speed": tracked.TrackedState(
+            jnp.zeros(3, F64), jnp.zeros(3, F64), jnp.zeros(2, F64), jnp.zeros(2, F64)
+        ),
+        "reversal": tracked.TrackedState(
+            jnp.zeros(3, F64), jnp.asarray([0.1, 0.0, 0.0], F64), jnp.asarray([-0.05, 0.004], F64), jnp.zeros(2, F64)
+        ),
+    }
+    for name, state in cases.items():
+        slip = tracked.slip_ratio(
+            params, state.crawler_speed, tracked.crawler_ground_speed(params, state.body_velocity)
+        )
+        if "zero slip" in name:
+            assert np.all(np.asarray(slip) == 0.0)
+        for torque in (jnp.zeros(2, F64), jnp.asarray([0.2, -0.2], F64)):
+            value, (grad_params, grad_state, grad_torque) = step_value_and_gradient(params, state, torque)
+            leaves = [value, grad_torque, *grad_params, *grad_state]
+            assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in leaves), name
+            assert float(jnp.max(jnp.abs(grad_torque))) > 0  # the torque reaches the state
+
+
+def test_float32_step_finite_and_close_to_float64():
+    torque = (0.12, 0.09)
+    results = {}
+    for dtype in (jnp.float32, F64):
+        params = tracked.default_params("carpet", dtype)
+        final = simulate(
+            params, tracked.rest_state(dtype=dtype), jnp.asarray(torque, dtype), jnp.asarray(5e-4, dtype), 2000
+        )
+        assert all(leaf.dtype == dtype for leaf in final)
+        results[dtype] = np.asarray(tracked.state_to_vector(final), np.float64)
+    assert np.all(np.isfinite(results[jnp.float32]))
+    # 2000 float32 steps: rounding of 6e-8 per step accumulates to ~1e-4 relative at worst.
+    np.testing.assert_allclose(results[jnp.float32][:3], results[F64][:3], rtol=1e-3, atol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Bad input
+
+
+@pytest.mark.parametrize(
+    "override, field",
+    [
+        ({"mass": -5.3}, "mass"),
+        ({"sprocket_radius": 0.0}, "sprocket_radius"),
+        ({"friction": float("nan")}, "friction"),
+        ({"shear_modulus": float("inf")}, "shear_modulus"),
+        ({"tread": -0.24}, "tread"),
+    ],
+)
+def test_validate_params_names_the_bad_field(override, field):
+    params = tracked.default_params("carpet", F64, **override)
+    with pytest.raises(ParameterError, match=rf"^vehicle\.{field}: "):
+        tracked.validate_params(params)
+
+
+def test_validate_params_accepts_defaults_and_batched_leaves():
+    params = tracked.default_params("concrete", F64)
+    assert tracked.validate_params(params) is params
+    batched = params._replace(friction=jnp.asarray([0.4, 0.8], F64))
+    tracked.validate_params(batched)
+    with pytest.raises(ParameterError, match=r"^vehicle\.friction: "):
+        tracked.validate_params(params._replace(friction=jnp.asarray([0.4, np.nan], F64)))
+    with pytest.raises(ParameterError, match="unknown tracked-vehicle parameter"):
+        tracked.default_params("concrete", F64, masss=5.0)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("pose", jnp.zeros(2)),
+        ("body_velocity", jnp.zeros((3, 2))),
+        ("crawler_speed", jnp.zeros(3)),
+        ("sprocket_angle", jnp.zeros(())),
+        ("pose", jnp.asarray([0.0, np.nan, 0.0])),
+    ],
+)
+def test_validate_state_names_the_bad_field(field, value):
+    state = tracked.rest_state(dtype=F64)._replace(**{field: value})
+    with pytest.raises(ParameterError, match=rf"^initial\.{field}: "):
+        tracked.validate_state(state)
+    assert tracked.validate_state(tracked.rest_state(dtype=F64)) is not None
