@@ -397,6 +397,60 @@ def test_record_evaluation_order_and_zero_order_hold():
     assert float(np.abs(np.asarray(record.control)).max()) > 0.05  # the controller acted
 
 
+@jax.jit
+def replay_slip_velocity(plant_params, state, controls, substeps_array):
+    """Slip velocity v_c − v_g (ticks, substeps, 2) [m/s] after each sub-step, replaying held controls."""
+    substeps = substeps_array.shape[0]
+
+    def body(current, torque):
+        current, _ = tracked.step(plant_params, current, torque, PERIOD / substeps)
+        return current, current.crawler_speed - tracked.crawler_ground_speed(plant_params, current.body_velocity)
+
+    _, slip = jax.lax.scan(body, state, jnp.repeat(controls, substeps, axis=0))
+    return slip.reshape(controls.shape[0], substeps, 2)
+
+
+def reversal_amplitudes(slip):
+    """Per control period (torque held): the largest min(|Δs_k|, |Δs_{k+1}|) over single sign reversals
+    Δs_k Δs_{k+1} < 0, and over sustained ones (two reversals in a row, an oscillation) [m/s]."""
+    delta = np.diff(slip, axis=1)
+    single = delta[:, 1:] * delta[:, :-1] < 0
+    single_amplitude = np.where(single, np.minimum(np.abs(delta[:, 1:]), np.abs(delta[:, :-1])), 0.0)
+    sustained = single[:, 1:] & single[:, :-1]
+    sustained_amplitude = np.where(sustained, np.minimum(single_amplitude[:, 1:], single_amplitude[:, :-1]), 0.0)
+    return float(single_amplitude.max()), float(sustained_amplitude.max())
+
+
+@pytest.mark.parametrize("surface", ["concrete", "loose_sand"])
+def test_no_chatter_in_closed_loop_crawler_slip(surface):
+    # The closed loop replayed at sub-step level (the replay reproduces the engine, test above). The PI changes the
+    # torque every 3 ms, by up to 0.12 N m when an encoder count flips, so the slip velocity s = v_c − v_g kinks at
+    # the ticks; chatter would be s alternating from sub-step to sub-step while the torque is held. Threshold
+    # 1e-5 m/s as in test_tracked_plant.py (explicit Euler chatters at ~5 m/s here; one encoder count is
+    # 0.034 m/s). Measured: no sustained alternation at all (0.0). A single reversal does occur right after a
+    # torque step: the crawler solve sees the ground speed of the previous sub-step, so the body's response lags
+    # the crawler's by one sub-step and s dips once, by ~Δa·dt — 2.7e-5 m/s on loose sand (K = 25 mm, the
+    # largest slip), 2.5e-7 on concrete. It is a first-order transient of the split step, not an oscillation:
+    # it halves with the sub-step (checked below: 2.7e-5 → 1.4e-5 m/s at 12 sub-steps).
+    params = loop_params(surface=surface)
+    rest = tracked.rest_state(dtype=F64)
+    ticks = 667  # 2 s
+    _, record = engine.rollout_jit(make_loop(), params, rest, jax.random.PRNGKey(4), ticks)
+    controls = record.control
+    assert np.ptp(np.asarray(controls)) > 0.1  # the loop did work
+    single, sustained = reversal_amplitudes(
+        np.asarray(replay_slip_velocity(params.plant, rest, controls, jnp.zeros(6)))
+    )
+    assert sustained < 1e-5
+    assert single < 1e-4  # ≤ 0.3 % of one encoder count step
+    if surface == "loose_sand":
+        finer, finer_sustained = reversal_amplitudes(
+            np.asarray(replay_slip_velocity(params.plant, rest, controls, jnp.zeros(12)))
+        )
+        assert finer_sustained < 1e-5
+        assert 1.6 < single / finer < 2.5, (single, finer)  # measured 2.01
+
+
 def test_closed_loop_rejects_bad_substeps_and_period():
     with pytest.raises(ParameterError, match="substeps"):
         make_loop(substeps=0)
