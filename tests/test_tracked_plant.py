@@ -372,7 +372,7 @@ def test_open_loop_gradient_matches_central_differences(profile):
     for field in ("mass", "friction", "shear_modulus"):
         analytic = float(getattr(gradient, field))
         assert np.isfinite(analytic) and analytic != 0.0
-        # Relative step 1e-5: truncation ~1e-10, roundoff ~1e-11 (measured agreement 5e-11 – 3e-8).
+        # Relative step 1e-5: truncation ~1e-10, roundoff ~1e-11 (measured agreement 2e-11 – 2e-9).
         numeric = central_difference(lambda p: open_loop_cost_jit(p, torques, rest), params, field, 1e-5)
         assert abs(analytic - numeric) <= 1e-5 * abs(numeric), (field, analytic, numeric)
 
