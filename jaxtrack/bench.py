@@ -288,20 +288,18 @@ def _temp_bytes(compiled) -> int | None:
     return None if stats is None else int(stats.temp_size_in_bytes)
 
 
-def _time_calls(call, first_s: float | None = None) -> list[float]:
-    """Wall times of repeated calls of ``call()`` (which blocks until its result is ready)."""
-    times: list[float] = []
-    if first_s is not None and first_s > LONG_CALL_S:
-        limit = 1
-    else:
-        limit = MAX_REPEATS
+def _time_calls(call, first_s: float | None = None) -> list[tuple[float, float]]:
+    """(wall, process CPU) seconds of repeated calls of ``call()``; CPU time counts every thread of the process."""
+    times: list[tuple[float, float]] = []
+    limit = 1 if first_s is not None and first_s > LONG_CALL_S else MAX_REPEATS
     while len(times) < limit:
-        start = time.perf_counter()
+        cpu, start = time.process_time(), time.perf_counter()
         call()
-        times.append(time.perf_counter() - start)
-        if len(times) >= MIN_REPEATS and sum(times) >= MIN_TIMED_S:
+        times.append((time.perf_counter() - start, time.process_time() - cpu))
+        walls = [wall for wall, _ in times]
+        if len(times) >= MIN_REPEATS and sum(walls) >= MIN_TIMED_S:
             break
-        if times[-1] > LONG_CALL_S and len(times) >= 1:
+        if walls[-1] > LONG_CALL_S:
             break
     return times
 
@@ -330,8 +328,10 @@ def measure_jax(loop, params, plant_state, batch: int, steps: int, dtype, mode: 
     start = time.perf_counter()
     out = call()
     first_s = time.perf_counter() - start
-    times = _time_calls(call, first_s)
+    timed = _time_calls(call, first_s)
+    times = [wall for wall, _ in timed]
     best = min(times)
+    best_cpu = timed[times.index(best)][1]
     row = {
         "impl": "jax",
         "mode": mode,
@@ -341,6 +341,7 @@ def measure_jax(loop, params, plant_state, batch: int, steps: int, dtype, mode: 
         "sharded": devices > 1,
         "seconds": best,
         "seconds_all": times,
+        "cpu_s": best_cpu,
         "steps_per_s": batch * steps / best,
         "compile_s": compile_s,
         "first_call_s": first_s,
@@ -370,8 +371,10 @@ def measure_numpy(params, plant_state, batch: int, steps: int, dtype) -> dict:
     def call():
         out["final"], _ = bench_numpy.rollout(numpy_params, plant_state, batch, steps, **run_kwargs)
 
-    times = _time_calls(call)
+    timed = _time_calls(call)
+    times = [wall for wall, _ in timed]
     best = min(times)
+    best_cpu = timed[times.index(best)][1]
     tracemalloc.start()
     base = tracemalloc.get_traced_memory()[0]
     bench_numpy.rollout(numpy_params, plant_state, batch, min(steps, 2), **run_kwargs)
@@ -386,6 +389,7 @@ def measure_numpy(params, plant_state, batch: int, steps: int, dtype) -> dict:
         "sharded": False,
         "seconds": best,
         "seconds_all": times,
+        "cpu_s": best_cpu,
         "steps_per_s": batch * steps / best,
         "compile_s": None,
         "first_call_s": None,
@@ -506,7 +510,8 @@ def run_bench(settings: Settings, log=_log) -> dict:
             "friction_range": list(FRICTION_RANGE),
             "crawler_solver_iterations": tracked.CRAWLER_SOLVER_ITERATIONS,
             "grad_wrt": ["controller.kp", "controller.ki"],
-            "timing": "best of repeats after one warm-up call, block_until_ready",
+            "timing": "best wall time of repeats after one warm-up call, block_until_ready; cpu_s: process CPU "
+            "time of that call (all threads), which other processes on the machine do not inflate",
             "memory": "jax: XLA memory_analysis (arguments + outputs + temporaries - aliased, all devices); "
             "numpy: tracemalloc peak",
         },
