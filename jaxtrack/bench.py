@@ -450,6 +450,25 @@ def _format_table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def cpu_busy_fraction(interval: float = 0.5) -> float | None:
+    """Fraction of all CPU time spent busy over ``interval`` seconds (Linux ``/proc/stat``), or None.
+
+    Sampled before the bench starts, it is the share of the machine that other processes are using."""
+    def sample():
+        with open("/proc/stat", encoding="ascii") as handle:
+            values = [int(v) for v in handle.readline().split()[1:]]
+        return sum(values[:8]), values[3] + values[4]
+
+    try:
+        total0, idle0 = sample()
+        time.sleep(interval)
+        total1, idle1 = sample()
+    except (OSError, ValueError, IndexError):
+        return None
+    total = total1 - total0
+    return None if total <= 0 else 1.0 - (idle1 - idle0) / total
+
+
 def _log(message: str) -> None:
     print(f"bench: {message}", file=sys.stderr, flush=True)
 
@@ -462,8 +481,9 @@ def run_bench(settings: Settings, log=_log) -> dict:
 
     started = time.perf_counter()
     load_start = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
-    if load_start and load_start[0] > 0.5:
-        log(f"load average {load_start[0]:.2f} before the start: other processes share the CPU, timings will be low")
+    busy_start = cpu_busy_fraction()
+    if busy_start is not None and busy_start > 0.2:
+        log(f"{100 * busy_start:.0f}% of the CPU is busy before the start: other processes share it, timings will be low")
     previous_x64 = bool(jax.config.jax_enable_x64)
     if settings.dtype == "float64" and not previous_x64:
         jax.config.update("jax_enable_x64", True)
@@ -497,6 +517,7 @@ def run_bench(settings: Settings, log=_log) -> dict:
     machine = machine_info()
     machine["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     machine["load_average_start"] = load_start
+    machine["cpu_busy_before_start"] = busy_start
     return {
         "machine": machine,
         "config": {
@@ -531,12 +552,12 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--json: directory {directory!r} does not exist")
     report = run_bench(settings)
     machine = report["machine"]
-    load = machine.get("load_average_start")
+    busy = machine.get("cpu_busy_before_start")
     print(
         f"jaxtrack bench: {machine['processor']}, {machine['cpu_affinity'] or machine['cpu_count']} cores, "
         f"{machine['device_count']} {machine['backend']} device(s), jax {machine['jax']}, {settings.dtype}, "
         f"{settings.steps} control steps (T = {CONTROL_PERIOD * 1e3:g} ms, {SUBSTEPS} sub-steps) per rollout"
-        + (f", load average {load[0]:.2f} at the start" if load else "")
+        + (f"; CPU {100 * busy:.0f}% busy before the start" if busy is not None else "")
     )
     print(_format_table(report["results"]))
     if report["speedup_4096"] is not None:

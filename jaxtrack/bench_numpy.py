@@ -8,8 +8,8 @@ is (B,) or (B, 2) (right, left crawler) and every parameter is a scalar or (B,) 
 Same algorithm, step by step (see :mod:`jaxtrack.plants.tracked` for the equations):
 
 * crawler speeds by backward Euler with frozen ground speeds, solved by the same bracketed, safeguarded Newton
-  iteration with the same fixed iteration count (:data:`jaxtrack.plants.tracked.CRAWLER_SOLVER_ITERATIONS`) and the
-  same initial guess and bracket; the slope ∂r/∂v that JAX gets from ``jax.jvp`` is written out analytically;
+  iteration with the same fixed iteration count (:data:`jaxtrack.plants.tracked.CRAWLER_SOLVER_ITERATIONS`), the
+  same bracket narrowed at the same kinks, the same start and the same bisection rule; the slope ∂r/∂v that JAX gets from ``jax.jvp`` is written out analytically;
 * body velocities by the same linearly implicit Euler step ν⁺ = ν + h (I − h ∂a/∂ν)⁻¹ a(ν) under the driving force
   the crawler solve balanced; the 3×3 Jacobian ∂a/∂(v_x, v_y, φ̇) that JAX gets from ``jax.jacfwd`` is derived by
   hand (:func:`body_acceleration_and_jacobian`, checked against ``jax.jacfwd`` in ``tests/test_bench.py``) and the
@@ -23,9 +23,8 @@ Only the random numbers differ: NumPy's :class:`numpy.random.Generator` replaces
 threefry is not the point); with every noise and bias standard deviation at zero the two loops compute the same
 trajectory up to floating-point rounding (``tests/test_bench.py``).
 
-Where JAX's derivative rules pick a value at a tie (``max`` splits the derivative ½/½ between equal arguments,
-``abs`` takes +1 at zero, ``clip`` is max-then-min), the Jacobian here makes the same choice, so that it equals
-``jax.jacfwd`` also at the non-smooth points a vehicle starting from rest sits on.
+The Newton slope is written with one-sided derivatives of |·|, max and clip, where JAX splits ties ½/½; the two can
+differ only on the exact kinks, which changes the path of an iteration but not the root it converges to.
 """
 
 from __future__ import annotations

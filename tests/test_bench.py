@@ -182,7 +182,7 @@ def test_run_writes_json(tmp_path, capsys, monkeypatch):
         ("jax", "forward", 2), ("jax", "grad", 2), ("numpy", "forward", 2),
     ]
     for row in rows:
-        assert row["steps_per_s"] > 0 and row["peak_mem_mb"] >= 0 and row["steps"] == 3
+        assert row["steps_per_s"] > 0 and row["peak_mem_mb"] >= 0 and row["steps"] == 3 and row["cpu_s"] >= 0
     forward2 = rows[3]
     assert forward2["sharded"] == (jax.local_device_count() > 1) and forward2["speedup_vs_numpy"] > 0
     assert rows[1]["grad_over_forward"] > 0 and all(np.isfinite(rows[1]["grad"]))
