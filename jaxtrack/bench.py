@@ -54,6 +54,7 @@ SURFACE = "loose_sand"
 FRICTION_RANGE = (0.4, 0.6)
 SPEEDUP_TARGET = 10.0
 TARGET_BATCH = 4096
+INTERLEAVED_ROUNDS = 3  # extra alternating JAX/NumPy repeats per batch size (see retime_interleaved)
 # A configuration's repeats stop once their total wall time exceeds MIN_TIMED_S (at least MIN_REPEATS repeats,
 # MAX_REPEATS at most); a single call longer than LONG_CALL_S is repeated once only.
 MIN_REPEATS, MAX_REPEATS, MIN_TIMED_S, LONG_CALL_S = 2, 5, 1.0, 4.0
@@ -347,6 +348,7 @@ def measure_jax(loop, params, plant_state, batch: int, steps: int, dtype, mode: 
         "first_call_s": first_s,
         "peak_mem_mb": _memory_mb(compiled, devices),
         "memory_source": "xla_memory_analysis",
+        "_call": call,
     }
     if mode == "grad":
         value, grad = out
@@ -395,6 +397,7 @@ def measure_numpy(params, plant_state, batch: int, steps: int, dtype) -> dict:
         "first_call_s": None,
         "peak_mem_mb": peak / 1e6,
         "memory_source": "tracemalloc",
+        "_call": call,
         "mean_final_x": float(np.mean(out["final"].plant.x)),
     }
 
@@ -473,6 +476,23 @@ def _log(message: str) -> None:
     print(f"bench: {message}", file=sys.stderr, flush=True)
 
 
+def retime_interleaved(rows: list[dict], rounds: int = INTERLEAVED_ROUNDS) -> None:
+    """Time the rows' calls again in alternation (A, B, A, B, ...) and keep each row's best time.
+
+    The machines are shared and their speed drifts over seconds; timing the JAX loop and the NumPy loop in turns
+    makes their ratio robust to a slow phase that would otherwise hit only one of them.
+    """
+    for _ in range(rounds):
+        for row in rows:
+            cpu, start = time.process_time(), time.perf_counter()
+            row["_call"]()
+            wall, cpu_s = time.perf_counter() - start, time.process_time() - cpu
+            row["seconds_all"].append(wall)
+            if wall < row["seconds"]:
+                row["seconds"], row["cpu_s"] = wall, cpu_s
+                row["steps_per_s"] = row["batch"] * row["steps"] / wall
+
+
 def run_bench(settings: Settings, log=_log) -> dict:
     """Run every configuration of ``settings``; returns the report (the JSON document)."""
     import jax
@@ -503,13 +523,17 @@ def run_bench(settings: Settings, log=_log) -> dict:
             if settings.grad:
                 log(f"jax grad, batch {batch}")
                 grad = measure_jax(loop, params, plant_state, batch, settings.steps, dtype, "grad", target)
-                grad["grad_over_forward"] = grad["seconds"] / forward["seconds"]
                 rows.append(grad)
             if settings.numpy:
                 log(f"numpy forward, batch {batch}")
                 reference = measure_numpy(params, plant_state, batch, settings.steps, dtype)
+                retime_interleaved([forward, reference] + ([grad] if settings.grad else []))
                 forward["speedup_vs_numpy"] = forward["steps_per_s"] / reference["steps_per_s"]
                 rows.append(reference)
+            if settings.grad:
+                grad["grad_over_forward"] = grad["seconds"] / forward["seconds"]
+            for row in rows:
+                row.pop("_call", None)
     finally:
         if settings.dtype == "float64" and not previous_x64:
             jax.config.update("jax_enable_x64", False)
@@ -531,7 +555,8 @@ def run_bench(settings: Settings, log=_log) -> dict:
             "friction_range": list(FRICTION_RANGE),
             "crawler_solver_iterations": tracked.CRAWLER_SOLVER_ITERATIONS,
             "grad_wrt": ["controller.kp", "controller.ki"],
-            "timing": "best wall time of repeats after one warm-up call, block_until_ready; cpu_s: process CPU "
+            "timing": "best wall time of repeats after one warm-up call, block_until_ready, then "
+            f"{INTERLEAVED_ROUNDS} more rounds alternating the JAX and NumPy forward calls; cpu_s: process CPU "
             "time of that call (all threads), which other processes on the machine do not inflate",
             "memory": "jax: XLA memory_analysis (arguments + outputs + temporaries - aliased, all devices); "
             "numpy: tracemalloc peak",

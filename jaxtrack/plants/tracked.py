@@ -82,6 +82,7 @@ from jaxtrack.terrain import track_traction
 
 LATERAL_QUADRATURE_NODES = 8
 CRAWLER_SOLVER_ITERATIONS = 16
+NEWTON_UNROLL = 4
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(LATERAL_QUADRATURE_NODES)
 
 
@@ -269,15 +270,18 @@ def driving_forces(params: TrackedParams, crawler_speed, ground_speed):
 
 def skid_resistance(params: TrackedParams, body_velocity):
     """Lateral force F_y [N] and turning-resistance moment M_z [N m] of the simple kinetic skid model."""
-    dtype = body_velocity.dtype
     half_length = 0.5 * params.contact_length
-    nodes = half_length * jnp.asarray(_GL_NODES, dtype)
-    weights = half_length * jnp.asarray(_GL_WEIGHTS, dtype)
     load_per_length = params.lateral_friction * params.mass * params.gravity / params.contact_length
-    sliding = jnp.tanh((body_velocity[1] + body_velocity[2] * nodes) / params.sliding_velocity_scale)
-    lateral_force = -load_per_length * jnp.sum(weights * sliding)
-    moment = -load_per_length * jnp.sum(weights * nodes * sliding)
-    return lateral_force, moment
+    lateral_force = jnp.zeros_like(body_velocity[1])
+    moment = jnp.zeros_like(body_velocity[1])
+    # The quadrature is unrolled over its (static) nodes: scalar terms vectorise along the batch under vmap, while
+    # a (nodes,)-shaped reduction becomes a small library call per vehicle on XLA:CPU (measured 1.4x slower).
+    for node, weight in zip(_GL_NODES, _GL_WEIGHTS):
+        position = half_length * float(node)
+        sliding = jnp.tanh((body_velocity[1] + body_velocity[2] * position) / params.sliding_velocity_scale)
+        lateral_force = lateral_force + float(weight) * sliding
+        moment = moment + float(weight) * position * sliding
+    return -load_per_length * half_length * lateral_force, -load_per_length * half_length * moment
 
 
 def motor_force(params: TrackedParams, torque):
@@ -345,12 +349,26 @@ def state_derivative(params: TrackedParams, state: TrackedState, torque) -> Trac
 
 
 def _solve_crawler_speed(params: TrackedParams, crawler_speed, ground_speed, applied_force, dt):
-    """Backward-Euler crawler speeds v⁺ (2,) [m/s] with frozen ground speeds; implicit gradient (custom_root)."""
+    """Backward-Euler crawler speeds v⁺ (2,) [m/s] with frozen ground speeds; implicit gradient (custom_root).
+
+    The two crawlers are solved as two scalar problems: under ``vmap`` every Newton array is then (B,) and
+    vectorises along the batch (a (B, 2) layout vectorises along the 2-long axis on XLA:CPU, 2.3x slower).
+    """
+    normal = normal_forces(params)
+    speeds = [
+        _solve_one_crawler(params, normal[i], crawler_speed[i], ground_speed[i], applied_force[i], dt) for i in range(2)
+    ]
+    return jnp.stack(speeds)
+
+
+def _solve_one_crawler(params: TrackedParams, normal_force, crawler_speed, ground_speed, applied_force, dt):
+    """Scalar backward-Euler crawler speed of one crawler (see :func:`_solve_crawler_speed`)."""
     mass = crawler_mass(params)
-    traction_bound = normal_forces(params) * params.friction
+    traction_bound = normal_force * params.friction
 
     def residual(speed):
-        force, _ = driving_forces(params, speed, ground_speed)
+        slip = slip_ratio(params, speed, ground_speed)
+        force = track_traction(slip, normal_force, params.friction, params.shear_modulus, params.contact_length)
         return mass * (speed - crawler_speed) / dt - applied_force + force
 
     def solve(residual_fn, _initial_guess):
@@ -383,24 +401,26 @@ def _solve_crawler_speed(params: TrackedParams, crawler_speed, ground_speed, app
             speed = jnp.where(inside, candidate, 0.5 * (low + high))
             return speed, low, high
 
-        speed, _, _ = jax.lax.fori_loop(0, CRAWLER_SOLVER_ITERATIONS, newton, (guess, low, high))
+        speed, _, _ = jax.lax.fori_loop(
+            0, CRAWLER_SOLVER_ITERATIONS, newton, (guess, low, high), unroll=NEWTON_UNROLL
+        )
         return speed
 
     def tangent_solve(linear_fn, rhs):
-        # The two crawler residuals are independent: the Jacobian is diagonal.
         return rhs / linear_fn(jnp.ones_like(rhs))
 
     return jax.lax.custom_root(residual, crawler_speed, solve, tangent_solve)
 
 
 def _solve3(matrix, rhs):
-    """Solve a 3×3 linear system by Cramer's rule (fuses under XLA; the matrix is near identity here)."""
-    a, b, c = matrix[0], matrix[1], matrix[2]
-    det = jnp.dot(a, jnp.cross(b, c))
-    cols = matrix.T
-    x0 = jnp.dot(rhs, jnp.cross(cols[1], cols[2]))
-    x1 = jnp.dot(cols[0], jnp.cross(rhs, cols[2]))
-    x2 = jnp.dot(cols[0], jnp.cross(cols[1], rhs))
+    """Solve a 3×3 linear system by Cramer's rule, written out in scalars (fuses and vectorises under vmap)."""
+    (a, b, c), (d, e, f), (g, h, i) = [[matrix[r, col] for col in range(3)] for r in range(3)]
+    x, y, z = rhs[0], rhs[1], rhs[2]
+    cofactor_a, cofactor_b, cofactor_c = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * cofactor_a + b * cofactor_b + c * cofactor_c
+    x0 = x * cofactor_a + b * (f * z - y * i) + c * (y * h - e * z)
+    x1 = a * (y * i - f * z) + x * cofactor_b + c * (d * z - y * g)
+    x2 = a * (e * z - y * h) + b * (y * g - d * z) + x * cofactor_c
     return jnp.stack([x0, x1, x2]) / det
 
 
