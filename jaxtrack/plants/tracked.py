@@ -82,7 +82,7 @@ from jaxtrack.terrain import track_traction
 
 LATERAL_QUADRATURE_NODES = 8
 CRAWLER_SOLVER_ITERATIONS = 16
-NEWTON_UNROLL = 4
+NEWTON_UNROLL = 4  # Newton iterations unrolled per loop trip (fewer loop-carried copies; 16 unrolled is slower)
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(LATERAL_QUADRATURE_NODES)
 
 
