@@ -441,8 +441,12 @@ def step(params: TrackedParams, state: TrackedState, torque, dt) -> tuple[Tracke
         return _body_acceleration_under_force(params, velocity, driving_force)
 
     velocity = state.body_velocity
-    accel, jacobian = acceleration(velocity), jax.jacfwd(acceleration)(velocity)
+    # The Jacobian column by column (three JVPs): ``jacfwd`` would batch the tangents into a 3-long trailing axis,
+    # which XLA:CPU vectorises along instead of the batch.
     eye = jnp.eye(3, dtype=velocity.dtype)
+    accel = acceleration(velocity)
+    columns = [jax.jvp(acceleration, (velocity,), (eye[i],))[1] for i in range(3)]
+    jacobian = jnp.stack(columns, axis=1)
     new_velocity = velocity + dt * _solve3(eye - dt * jacobian, accel)
 
     phi = state.pose[2]
