@@ -133,6 +133,8 @@ class PlantConstants:
         self.yaw_inertia = get("yaw_inertia")
         self.contact_length = get("contact_length")
         self.torque_limit = get("torque_limit")
+        self.stall_torque_2 = _pair(get("stall_torque"))
+        self.no_load_speed_2 = _pair(get("no_load_speed"))
         self.sliding_velocity_scale = get("sliding_velocity_scale")
         self.slip_velocity_floor = get("slip_velocity_floor")
         normal = 0.5 * self.mass * get("gravity")  # N_r = N_l
@@ -202,7 +204,24 @@ def driving_forces(c: PlantConstants, speed, ground, derivative: bool = False):
     return force, slip, c.traction_scale_2 * slope * c.slip_scale_2 * d_slip
 
 
-def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, applied_force, dt):
+def motor_force(c: PlantConstants, torque, speed, derivative: bool = False):
+    """(B, 2) motor forces under the current limit and the back-EMF lines (``tracked.motor_force``) and, if asked,
+    their derivative with respect to the crawler speed."""
+    upper_line = c.stall_torque_2 * (1.0 - speed / c.no_load_speed_2)
+    lower_line = -c.stall_torque_2 * (1.0 + speed / c.no_load_speed_2)
+    upper = np.clip(upper_line, -c.torque_limit_2, c.torque_limit_2)
+    lower = np.clip(lower_line, -c.torque_limit_2, c.torque_limit_2)
+    bounded = np.minimum(np.maximum(torque, lower), upper)
+    force = bounded / c.sprocket_radius_2
+    if not derivative:
+        return force, None
+    slope_line = -c.stall_torque_2 / c.no_load_speed_2 / c.sprocket_radius_2
+    inside_limit = lambda line: (line < c.torque_limit_2) & (line > -c.torque_limit_2)  # noqa: E731
+    on_line = ((bounded == upper_line) & inside_limit(upper_line)) | ((bounded == lower_line) & inside_limit(lower_line))
+    return force, np.where(on_line, slope_line, 0.0)
+
+
+def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, torque, dt):
     """Backward-Euler crawler speeds (B, 2): the bracketed, safeguarded Newton iteration of
     ``jaxtrack.plants.tracked._solve_crawler_speed``: the same bracket, narrowed by the residual's sign at the same
     kinks, the same start on the side of monotone convergence, the same iteration count and bisection rule."""
@@ -210,13 +229,23 @@ def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, applied_force,
 
     def residual(speed, derivative=False):
         force, _, d_force = driving_forces(c, speed, ground, derivative)
-        value = mass * (speed - crawler_speed) / dt - applied_force + force
-        return value, (mass / dt + d_force if derivative else None)
+        applied, d_applied = motor_force(c, torque, speed, derivative)
+        value = mass * (speed - crawler_speed) / dt - applied + force
+        return value, (mass / dt + d_force - d_applied if derivative else None)
 
-    low = crawler_speed + dt * (applied_force - c.bound_2) / mass
-    high = crawler_speed + dt * (applied_force + c.bound_2) / mass
+    force_bound = c.torque_limit_2 / c.sprocket_radius_2
+    low = crawler_speed - dt * (force_bound + c.bound_2) / mass
+    high = crawler_speed + dt * (force_bound + c.bound_2) / mass
+    effective = np.clip(torque, -c.torque_limit_2, c.torque_limit_2)
+    beyond = c.no_load_speed_2 * (1.0 + c.torque_limit_2 / c.stall_torque_2)
+    motor_kinks = (
+        c.no_load_speed_2 * (1.0 - effective / c.stall_torque_2),
+        -c.no_load_speed_2 * (1.0 + effective / c.stall_torque_2),
+        beyond,
+        -beyond,
+    )
     reach = np.maximum(np.abs(ground), c.floor_2)
-    for kink in (-reach, reach, ground - reach, ground + reach, ground):
+    for kink in (*motor_kinks, -reach, reach, ground - reach, ground + reach, ground):
         value, _ = residual(kink)
         low = np.where((value <= 0) & (kink > low), kink, low)
         high = np.where((value >= 0) & (kink < high), kink, high)
@@ -292,9 +321,9 @@ def _solve3(m, rhs):
 
 def plant_step(c: PlantConstants, state: PlantState, torque, dt) -> tuple[PlantState, PlantOutput]:
     """One plant sub-step of ``dt`` [s] under torques (B, 2) [N m] (``jaxtrack.plants.tracked.step``)."""
-    applied = np.clip(torque, -c.torque_limit_2, c.torque_limit_2) / c.sprocket_radius_2
     ground = ground_speed(c, state.vx, state.wz)
-    speed = solve_crawler_speed(c, state.crawler_speed, ground, applied, dt)
+    speed = solve_crawler_speed(c, state.crawler_speed, ground, torque, dt)
+    applied, _ = motor_force(c, torque, speed)
     force, slip, _ = driving_forces(c, speed, ground)
     vx, vy, wz = state.vx, state.vy, state.wz
     accel, jac = body_acceleration_and_jacobian(c, vx, vy, wz, force)

@@ -264,11 +264,21 @@ def test_crawler_solve_does_not_cycle_across_the_traction_sigmoid():
 
 
 def chatter_amplitude(slip_velocity):
-    """Largest step-to-step alternation of the slip velocity s = v_c − v_g (n, 2) [m/s]: max over k of
-    min(|Δs_k|, |Δs_{k+1}|) where Δs_k Δs_{k+1} < 0 (zero when s is monotone between its genuine extrema)."""
+    """Largest sustained step-to-step alternation (a zigzag: two direction reversals in a row) of the slip velocity
+    s = v_c − v_g (n, 2) [m/s]: max over k of min(|Δs_k|, |Δs_{k+1}|, |Δs_{k+2}|) where Δs_k Δs_{k+1} < 0 and
+    Δs_{k+1} Δs_{k+2} < 0. A single reversal is a genuine extremum of s; at a kink of the motor's torque–speed
+    characteristic (the crawler spinning up to the back-EMF line) it is sharp, so its Δs is not small, but it
+    happens once, whereas chatter alternates every step."""
     delta = np.diff(slip_velocity, axis=0)
-    alternating = delta[1:] * delta[:-1] < 0
-    return float(np.max(np.where(alternating, np.minimum(np.abs(delta[1:]), np.abs(delta[:-1])), 0.0), initial=0.0))
+    zigzag = (delta[1:-1] * delta[:-2] < 0) & (delta[2:] * delta[1:-1] < 0)
+    size = np.minimum(np.minimum(np.abs(delta[:-2]), np.abs(delta[1:-1])), np.abs(delta[2:]))
+    return float(np.max(np.where(zigzag, size, 0.0), initial=0.0))
+
+
+def reversal_count(slip_velocity):
+    """Number of step-to-step direction reversals of s per crawler (genuine extrema are few)."""
+    delta = np.diff(slip_velocity, axis=0)
+    return np.sum(delta[1:] * delta[:-1] < 0, axis=0)
 
 
 # Chatter threshold. An explicit scheme on the crawler mode (J_c = J_m/R² = 1.24 g against ≈ 1e4 N s/m of slip
@@ -288,6 +298,7 @@ def test_no_chatter_in_crawler_slip_at_paper_parameters(surface, torque):
     ground = jax.vmap(tracked.crawler_ground_speed, in_axes=(None, 0))(params, states.body_velocity)
     slip_velocity = np.asarray(states.crawler_speed - ground)
     assert chatter_amplitude(slip_velocity) < CHATTER_THRESHOLD
+    assert np.all(reversal_count(slip_velocity) <= 4)  # a handful of genuine extrema in 2000 sub-steps
     assert np.all(np.isfinite(slip_velocity))
 
 
@@ -296,10 +307,9 @@ def test_chatter_metric_detects_explicit_euler_chatter():
     # the engine sub-step chatters far above the threshold.
     params = tracked.default_params("concrete", F64)
     mass, ground, dt = tracked.crawler_mass(params), jnp.asarray([0.1, 0.1], F64), 5e-4
-    applied = tracked.motor_force(params, jnp.asarray([0.3, 0.3], F64))
-
     def explicit(speed, _):
         force, _ = tracked.driving_forces(params, speed, ground)
+        applied = tracked.motor_force(params, jnp.asarray([0.3, 0.3], F64), speed)
         speed = speed + dt * (applied - force) / mass
         return speed, speed
 

@@ -39,8 +39,9 @@ that gradients exist:
 
 evaluated by Gauss–Legendre quadrature (``LATERAL_QUADRATURE_NODES`` nodes). As v_s → 0 and v_y = 0 this gives
 M_z = −μ_t m g L/4 sign(φ̇), Wong's turning-resistance moment. Motion resistance R_i = f_r N_i tanh(v_g,i / v_s).
-Normal loads N_i = m g / 2 (flat ground, centre of gravity on the centreline). Motor torques are saturated at
-± ``torque_limit`` before they act.
+Normal loads N_i = m g / 2 (flat ground, centre of gravity on the centreline). Motor torques are limited by
+the current limit ± ``torque_limit`` and by the DC motor's voltage-limited torque–speed lines (back-EMF), so that a
+crawler that loses traction spins up to at most the no-load speed instead of without bound.
 
 Integrator (:func:`step`)
 -------------------------
@@ -65,6 +66,9 @@ The scheme is first order; ``tests/test_tracked_plant.py`` shows its convergence
 Values the paper does not give (Table 2 gives m, W, J_m, R): J_v = m (L² + W²)/12 for a uniform plate of the
 contact footprint; L = 0.25 m (REFERENCE §1: 0.2–0.3 m for a ~5 kg robot); torque limit 1.0 N m at the sprocket
 (F_mt ≤ 20 N per crawler, above the traction limit N μ ≈ 16 N on concrete, so traction, not the motor, limits);
+stall torque 3 N m and no-load crawler speed 1.5 m/s for the voltage-limited torque–speed line (a 12 V gear motor
+with K_t = 0.0134 N m/A, Table 2, geared about 1:25: no-load 895 rad/s at the motor, 36 rad/s at the sprocket),
+so the line only binds above 1 m/s, five times the experiments' cruise speed;
 surface coefficients μ, K, μ_t, f_r from :data:`jaxtrack.terrain.SURFACES`.
 """
 
@@ -100,7 +104,9 @@ class TrackedParams(NamedTuple):
       shear_modulus: K [m], eq. (8).
       lateral_friction: μ_t [-], skid-steering lateral resistance coefficient.
       rolling_resistance: f_r [-], motion resistance / normal load.
-      torque_limit: [N m], saturation of each sprocket torque.
+      torque_limit: [N m], current limit of each sprocket torque.
+      stall_torque: [N m], voltage-limited stall torque of the DC motor at the sprocket (torque–speed line).
+      no_load_speed: [m/s], crawler speed R ω at which the voltage-limited torque falls to zero.
       gravity: g [m/s²].
       slip_velocity_floor: ε [m/s], floor of the slip-ratio denominator.
       sliding_velocity_scale: v_s [m/s], tanh regularisation of Coulomb signs.
@@ -117,6 +123,8 @@ class TrackedParams(NamedTuple):
     lateral_friction: jax.Array
     rolling_resistance: jax.Array
     torque_limit: jax.Array
+    stall_torque: jax.Array
+    no_load_speed: jax.Array
     gravity: jax.Array
     slip_velocity_floor: jax.Array
     sliding_velocity_scale: jax.Array
@@ -174,6 +182,8 @@ def default_params(surface_name: str = "concrete", dtype=jnp.float32, **override
         lateral_friction=ground.lateral_friction,
         rolling_resistance=ground.rolling_resistance,
         torque_limit=1.0,
+        stall_torque=3.0,
+        no_load_speed=1.5,
         gravity=9.81,
         slip_velocity_floor=0.01,
         sliding_velocity_scale=0.01,
@@ -198,6 +208,8 @@ PARAM_RANGES: dict[str, tuple[float, float]] = {
     "lateral_friction": (0.0, 3.0),
     "rolling_resistance": (0.0, 1.0),
     "torque_limit": (1e-6, 1e5),
+    "stall_torque": (1e-6, 1e6),
+    "no_load_speed": (1e-3, 1e3),
     "gravity": (0.0, 100.0),
     "slip_velocity_floor": (1e-6, 1.0),
     "sliding_velocity_scale": (1e-6, 1.0),
@@ -284,9 +296,15 @@ def skid_resistance(params: TrackedParams, body_velocity):
     return -load_per_length * half_length * lateral_force, -load_per_length * half_length * moment
 
 
-def motor_force(params: TrackedParams, torque):
-    """(2,) [N] F_mt,i = sat(τ_i)/R, the sprocket torques saturated at ± torque_limit."""
-    return jnp.clip(torque, -params.torque_limit, params.torque_limit) / params.sprocket_radius
+def motor_force(params: TrackedParams, torque, crawler_speed):
+    """(2,) [N] F_mt,i = τ_i/R of the motors: the commanded torque limited by the current limit ± torque_limit and
+    by the voltage-limited DC-motor lines τ ≤ τ_s (1 − v/v_0), τ ≥ −τ_s (1 + v/v_0) (back-EMF; τ_s = stall_torque,
+    v_0 = no_load_speed, v the crawler speed), both lines themselves within the current limit (above the no-load
+    speed the motor brakes, with at most the limited current)."""
+    limit = params.torque_limit
+    upper = jnp.clip(params.stall_torque * (1.0 - crawler_speed / params.no_load_speed), -limit, limit)
+    lower = jnp.clip(-params.stall_torque * (1.0 + crawler_speed / params.no_load_speed), -limit, limit)
+    return jnp.minimum(jnp.maximum(torque, lower), upper) / params.sprocket_radius
 
 
 def body_acceleration(params: TrackedParams, body_velocity, crawler_speed):
@@ -325,7 +343,7 @@ def state_derivative(params: TrackedParams, state: TrackedState, torque) -> Trac
     Args:
       params: :class:`TrackedParams`.
       state: :class:`TrackedState`.
-      torque: (2,) [N m] sprocket torques (τ_r, τ_l), saturated at ± torque_limit.
+      torque: (2,) [N m] commanded sprocket torques (τ_r, τ_l), limited as :func:`motor_force` says.
 
     Returns:
       :class:`TrackedState` of time derivatives (same structure and units per second).
@@ -335,7 +353,7 @@ def state_derivative(params: TrackedParams, state: TrackedState, torque) -> Trac
     pose_rate = jnp.stack([v_x * jnp.cos(phi) - v_y * jnp.sin(phi), v_x * jnp.sin(phi) + v_y * jnp.cos(phi), yaw_rate])
     ground_speed = crawler_ground_speed(params, state.body_velocity)
     force, _ = driving_forces(params, state.crawler_speed, ground_speed)
-    crawler_acceleration = (motor_force(params, torque) - force) / crawler_mass(params)
+    crawler_acceleration = (motor_force(params, torque, state.crawler_speed) - force) / crawler_mass(params)
     return TrackedState(
         pose=pose_rate,
         body_velocity=body_acceleration(params, state.body_velocity, state.crawler_speed),
@@ -348,7 +366,7 @@ def state_derivative(params: TrackedParams, state: TrackedState, torque) -> Trac
 # Discrete stepper
 
 
-def _solve_crawler_speed(params: TrackedParams, crawler_speed, ground_speed, applied_force, dt):
+def _solve_crawler_speed(params: TrackedParams, crawler_speed, ground_speed, torque, dt):
     """Backward-Euler crawler speeds v⁺ (2,) [m/s] with frozen ground speeds; implicit gradient (custom_root).
 
     The two crawlers are solved as two scalar problems: under ``vmap`` every Newton array is then (B,) and
@@ -356,24 +374,43 @@ def _solve_crawler_speed(params: TrackedParams, crawler_speed, ground_speed, app
     """
     normal = normal_forces(params)
     speeds = [
-        _solve_one_crawler(params, normal[i], crawler_speed[i], ground_speed[i], applied_force[i], dt) for i in range(2)
+        _solve_one_crawler(params, normal[i], crawler_speed[i], ground_speed[i], torque[i], dt) for i in range(2)
     ]
     return jnp.stack(speeds)
 
 
-def _solve_one_crawler(params: TrackedParams, normal_force, crawler_speed, ground_speed, applied_force, dt):
-    """Scalar backward-Euler crawler speed of one crawler (see :func:`_solve_crawler_speed`)."""
+def _solve_one_crawler(params: TrackedParams, normal_force, crawler_speed, ground_speed, torque, dt):
+    """Scalar backward-Euler crawler speed of one crawler (see :func:`_solve_crawler_speed`).
+
+    The motor force is implicit too (its back-EMF line is as stiff as the traction: τ_s/(R² v_0) ≈ 800 N s/m
+    against J_c/h ≈ 2.5 N s/m); it is non-increasing in v⁺, so the residual stays increasing.
+    """
     mass = crawler_mass(params)
     traction_bound = normal_force * params.friction
+    force_bound = params.torque_limit / params.sprocket_radius
 
     def residual(speed):
         slip = slip_ratio(params, speed, ground_speed)
         force = track_traction(slip, normal_force, params.friction, params.shear_modulus, params.contact_length)
-        return mass * (speed - crawler_speed) / dt - applied_force + force
+        applied = motor_force(params, torque, speed)
+        return mass * (speed - crawler_speed) / dt - applied + force
 
     def solve(residual_fn, _initial_guess):
-        low = crawler_speed + dt * (applied_force - traction_bound) / mass
-        high = crawler_speed + dt * (applied_force + traction_bound) / mass
+        low = crawler_speed - dt * (force_bound + traction_bound) / mass
+        high = crawler_speed + dt * (force_bound + traction_bound) / mass
+        # The motor lines' kinks (where the back-EMF line meets the commanded or the current-limited torque) bend
+        # the residual convex; the bracket is narrowed at them first, so that Newton starts in a kink-free piece.
+        effective = jnp.clip(torque, -params.torque_limit, params.torque_limit)
+        beyond = params.no_load_speed * (1.0 + params.torque_limit / params.stall_torque)
+        for kink in (
+            params.no_load_speed * (1.0 - effective / params.stall_torque),
+            -params.no_load_speed * (1.0 + effective / params.stall_torque),
+            beyond,
+            -beyond,
+        ):
+            value = residual_fn(kink)
+            low = jnp.where((value <= 0) & (kink > low), kink, low)
+            high = jnp.where((value >= 0) & (kink < high), kink, high)
         # Start Newton on the side from which it converges monotonically. λ(v⁺) is non-decreasing, concave for
         # v⁺ ≥ v_g and convex for v⁺ ≤ v_g (its kinks, |v⁺| = m and the clip at v⁺ = v_g ± m with
         # m = max(|v_g|, ε), all bend that way), and f is concave for λ ≥ 0 and odd, so the residual is concave
@@ -430,9 +467,9 @@ def step(params: TrackedParams, state: TrackedState, torque, dt) -> tuple[Tracke
     The scheme (module docstring): implicit crawler speeds, linearly implicit body velocities, pose at the
     mid-step heading. Returns the new :class:`TrackedState` and the step's :class:`TrackedOutput`.
     """
-    applied_force = motor_force(params, torque)
     ground_speed = crawler_ground_speed(params, state.body_velocity)
-    crawler_speed = _solve_crawler_speed(params, state.crawler_speed, ground_speed, applied_force, dt)
+    crawler_speed = _solve_crawler_speed(params, state.crawler_speed, ground_speed, torque, dt)
+    applied_force = motor_force(params, torque, crawler_speed)
     driving_force, slip = driving_forces(params, crawler_speed, ground_speed)
 
     # The body receives exactly the driving force the crawler solve balanced (action = reaction within the step);
