@@ -16,6 +16,7 @@ EPILOG = """examples:
   jaxtrack run experiments/sand_drive.toml --out runs/carpet --set variants.loose_sand.terrain.surface=carpet
   jaxtrack config experiments/sand_drive.toml --set controller.kp=3     (print the resolved config)
   jaxtrack config --schema                                              (every key with unit and range)
+  jaxtrack train-tvnn experiments/tvnn_training.toml                    (re-create experiments/tvnn)
   jaxtrack bench --quick
 """
 
@@ -62,6 +63,16 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[], help="override a value")
     show.add_argument("--schema", action="store_true", help="print the schema instead")
 
+    train = commands.add_parser(
+        "train-tvnn",
+        help="train the TVNN velocity estimator on simulated data and save an orbax checkpoint",
+        description="Simulate closed-loop rollouts over random surfaces and references, fit the TVNN (5 inputs, 15 "
+        "tanh units, linear output) by L2-regularised least squares with Adam, and write the checkpoint directory "
+        "named by the config's output.checkpoint (relative to the config file).",
+    )
+    train.add_argument("config", metavar="CONFIG", help="training TOML (see experiments/tvnn_training.toml)")
+    train.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[], help="override a value")
+
     bench = commands.add_parser(
         "bench",
         help="benchmark the closed loop against a vectorised NumPy version",
@@ -107,6 +118,11 @@ def main(argv: list[str] | None = None) -> int:
             return _run(args)
         if args.command == "config":
             return _config(args)
+        if args.command == "train-tvnn":
+            from training import train_tvnn
+
+            train_tvnn.run(args.config, args.set)
+            return 0
         from jaxtrack import bench
 
         return bench.run(args)
