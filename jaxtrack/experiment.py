@@ -21,7 +21,7 @@ import numpy as np
 
 import jaxtrack
 from jaxtrack import config as config_lib
-from jaxtrack import engine, sensors
+from jaxtrack import engine, sensors, trajectories
 from jaxtrack.controllers import crawler_velocity
 from jaxtrack.errors import JaxtrackError, ParameterError
 from jaxtrack.plants import tracked
@@ -45,9 +45,7 @@ def _dtype(resolved: dict):
     return jnp.float64 if resolved["experiment"]["dtype"] == "float64" else jnp.float32
 
 
-def build_variant(resolved: dict) -> Built:
-    """Build the tracked-vehicle crawler-velocity loop of one resolved variant (validated parameters)."""
-    exp = resolved["experiment"]
+def _plant_and_sensors(resolved: dict):
     dtype = _dtype(resolved)
     vehicle = {k: v for k, v in resolved["vehicle"].items() if v is not None}
     terrain = resolved["terrain"]
@@ -59,6 +57,24 @@ def build_variant(resolved: dict) -> Built:
         plant_params = plant_params._replace(yaw_inertia=jnp.asarray(m * (length**2 + width**2) / 12.0, dtype))
     tracked.validate_params(plant_params)
     sensor_params = sensors.validate_params(sensors.default_params(dtype, **resolved["sensors"]))
+    return plant_params, sensor_params
+
+
+def _num_steps(exp: dict) -> int:
+    num_steps = int(round(exp["duration"] / exp["control_period"]))
+    if num_steps < 1:
+        raise ParameterError("experiment.duration: must cover at least one control period")
+    return num_steps
+
+
+def build_variant(resolved: dict, config_dir: Path | None = None) -> Built:
+    """Build the closed loop of one resolved variant (validated parameters), by ``controller.kind``."""
+    if resolved["controller"]["kind"] == "position":
+        return _build_position(resolved, config_dir or Path.cwd())
+    exp = resolved["experiment"]
+    dtype = _dtype(resolved)
+    plant_params, sensor_params = _plant_and_sensors(resolved)
+    vehicle = resolved["vehicle"]
     ctrl = resolved["controller"]
     controller_params = crawler_velocity.default_params(
         dtype,
@@ -81,10 +97,73 @@ def build_variant(resolved: dict) -> Built:
     )
     init = resolved["initial"]
     initial_state = tracked.rest_state((init["x"], init["y"], init["phi"]), dtype)
-    num_steps = int(round(exp["duration"] / exp["control_period"]))
-    if num_steps < 1:
-        raise ParameterError("experiment.duration: must cover at least one control period")
-    return Built(loop, engine.LoopParams(plant_params, sensor_params, controller_params), initial_state, num_steps)
+    return Built(loop, engine.LoopParams(plant_params, sensor_params, controller_params), initial_state, _num_steps(exp))
+
+
+def _build_position(resolved: dict, config_dir: Path) -> Built:
+    """The position-control system of paper 1 (:mod:`jaxtrack.controllers.position`) on the tracked vehicle."""
+    from jaxtrack.controllers import position
+    from jaxtrack.observers import heading, tvnn
+
+    exp, ctrl, traj_cfg = resolved["experiment"], resolved["controller"], resolved["trajectory"]
+    dtype = _dtype(resolved)
+    plant_params, sensor_params = _plant_and_sensors(resolved)
+    trajectory = trajectories.preset(
+        traj_cfg["name"], dtype, heading_from_path=1.0 if traj_cfg["heading_from_path"] else 0.0
+    )
+    if traj_cfg["start_at_command"]:
+        pose = tuple(float(v) for v in trajectories.initial_pose(trajectory))
+    else:
+        init = resolved["initial"]
+        pose = (init["x"], init["y"], init["phi"])
+    checkpoint = Path(ctrl["tvnn_checkpoint"])
+    if not checkpoint.is_absolute():
+        checkpoint = config_dir / checkpoint
+    network = tvnn.load(checkpoint, dtype)
+    vehicle = resolved["vehicle"]
+    yaw_inertia = ctrl["yaw_inertia"] if ctrl["yaw_inertia"] is not None else float(plant_params.yaw_inertia)
+    sensors_cfg = resolved["sensors"]
+    controller_params = position.default_params(
+        trajectory,
+        network,
+        dtype,
+        position_p=ctrl["position_p"],
+        position_d=ctrl["position_d"],
+        force_p=ctrl["force_p"],
+        force_i=ctrl["force_i"],
+        dob_cutoff=ctrl["dob_cutoff"],
+        dfob_cutoff=ctrl["dfob_cutoff"],
+        wob_cutoff=ctrl["wob_cutoff"],
+        velocity_filter_cutoff=ctrl["velocity_filter_cutoff"],
+        vtvc_gain=ctrl["vtvc_gain"],
+        velocity_p=ctrl["velocity_p"],
+        vtvc_limit=ctrl["vtvc_limit"],
+        vtvc_speed_floor=ctrl["vtvc_speed_floor"],
+        vtvc_enabled=1.0 if ctrl["vtvc"] else 0.0,
+        wob_compensation=1.0 if ctrl["wob_compensation"] else 0.0,
+        wob_yaw_compensation=1.0 if ctrl["wob_yaw_compensation"] else 0.0,
+        dob_compensation=1.0 if ctrl["dob_compensation"] else 0.0,
+        use_matrix_d=1.0 if ctrl["distribution"] == "matrix_d" else 0.0,
+        velocity_source=1.0 if ctrl["velocity_source"] == "encoder" else 0.0,
+        turning_rate_floor=ctrl["turning_rate_floor"],
+        mass=vehicle["mass"],
+        tread=vehicle["tread"],
+        sprocket_radius=vehicle["sprocket_radius"],
+        motor_inertia=vehicle["motor_inertia"],
+        yaw_inertia=yaw_inertia,
+        torque_limit=ctrl["torque_limit"],
+        period=exp["control_period"],
+        heading=heading.default_params(exp["control_period"], sensors_cfg["gyro_noise_std"], dtype=dtype),
+    )
+    loop = engine.ClosedLoop(
+        tracked.TrackedVehicle(),
+        sensors.TrackedSensors(),
+        position.PositionController(observer_method=ctrl["observer_method"], initial_pose=pose),
+        control_period=float(exp["control_period"]),
+        substeps=int(exp["substeps"]),
+    )
+    initial_state = tracked.rest_state(pose, dtype)
+    return Built(loop, engine.LoopParams(plant_params, sensor_params, controller_params), initial_state, _num_steps(exp))
 
 
 def _stack(trees):
@@ -96,7 +175,8 @@ def run_variants(cfg: config_lib.Config):
     if cfg.experiment["dtype"] == "float64":
         jax.config.update("jax_enable_x64", True)
     names = list(cfg.variants)
-    built = [build_variant(cfg.variants[name]) for name in names]
+    config_dir = Path(cfg.source).resolve().parent if cfg.source != "<dict>" else Path.cwd()
+    built = [build_variant(cfg.variants[name], config_dir) for name in names]
     first = built[0]
     params = _stack([b.params for b in built])
     initial = _stack([b.initial_state for b in built])
@@ -130,8 +210,64 @@ def _odometry(records, index: int, tread: float, dt: float):
     return np.stack([x, y, heading], axis=-1)
 
 
+POSITION_METRICS = ("positioning_error", "self_position_error", "heading_rmse", "lateral_error_max",
+                    "slip_ratio_mean_abs", "tvnn_velocity_rmse", "naive_velocity_rmse", "mean_speed",
+                    "force_opposite_sign_fraction")
+
+
+def _stats(values) -> dict:
+    return {"max": float(np.max(values)), "mean": float(np.mean(values)), "std": float(np.std(values))}
+
+
+def position_metrics(records, index: int, resolved: dict, is_diverged: bool) -> dict:
+    """Metrics of a position-control variant (issue contract; lengths in m, angles in rad).
+
+    positioning_error: norm of true − command position over all samples; self_position_error: norm of true −
+    response (dead-reckoned) position (Tables 6–7 definitions, with the simulation's truth for the camera);
+    heading_rmse: against the commanded heading where the trajectory commands one (turning, or heading_from_path),
+    else against the command path's tangent; lateral_error_max: largest |true − command| component across the
+    command path's tangent (across the commanded heading when the command does not move); slip_ratio_mean_abs:
+    mean |λ| of both crawlers; tvnn_velocity_rmse / naive_velocity_rmse: v̂_x of the TVNN / R(θ̇_r + θ̇_l)/2
+    against the true v_x; force_opposite_sign_fraction: share of samples after the first second in which the two
+    crawler driving forces have opposite signs (the decoupling of Figs. 8–9).
+    """
+    if is_diverged:
+        return {**{k: None for k in POSITION_METRICS}, "diverged": True}
+    pose = np.asarray(records.plant.pose[index], np.float64)
+    info = records.info
+    command = np.asarray(info.command[index], np.float64)
+    response = np.asarray(info.response[index], np.float64)
+    dt = resolved["experiment"]["control_period"]
+    error = pose[:, :2] - command[:, :2]
+    command_velocity = np.gradient(command[:, :2], dt, axis=0)
+    moving = np.linalg.norm(command_velocity, axis=1) > 1e-6
+    commands_heading = resolved["trajectory"]["name"] == "turning" or resolved["trajectory"]["heading_from_path"]
+    tangent = np.arctan2(command_velocity[:, 1], command_velocity[:, 0])
+    heading_reference = command[:, 2] if commands_heading else np.where(moving, tangent, command[:, 2])
+    heading_error = np.arctan2(np.sin(pose[:, 2] - heading_reference), np.cos(pose[:, 2] - heading_reference))
+    across = np.where(moving, tangent, command[:, 2])
+    lateral = -np.sin(across) * error[:, 0] + np.cos(across) * error[:, 1]
+    true_speed = np.asarray(records.plant.body_velocity[index, :, 0], np.float64)
+    force = np.asarray(records.output.driving_force[index], np.float64)
+    after = slice(int(round(1.0 / dt)), None)
+    return {
+        "positioning_error": _stats(np.linalg.norm(error, axis=1)),
+        "self_position_error": _stats(np.linalg.norm(pose[:, :2] - response[:, :2], axis=1)),
+        "heading_rmse": float(np.sqrt(np.mean(heading_error**2))),
+        "lateral_error_max": float(np.max(np.abs(lateral))),
+        "slip_ratio_mean_abs": float(np.mean(np.abs(np.asarray(records.output.slip_ratio[index])))),
+        "tvnn_velocity_rmse": float(np.sqrt(np.mean((np.asarray(info.velocity_estimate[index]) - true_speed) ** 2))),
+        "naive_velocity_rmse": float(np.sqrt(np.mean((np.asarray(info.naive_velocity[index]) - true_speed) ** 2))),
+        "mean_speed": float(np.mean(np.abs(true_speed))),
+        "force_opposite_sign_fraction": float(np.mean(force[after, 0] * force[after, 1] < 0)),
+        "diverged": False,
+    }
+
+
 def variant_metrics(records, index: int, resolved: dict, is_diverged: bool) -> dict:
     """Metrics of one variant (plain floats; ``None`` where a diverged rollout makes them meaningless)."""
+    if resolved["controller"]["kind"] == "position":
+        return position_metrics(records, index, resolved, is_diverged)
     if is_diverged:
         keys = ("slip_ratio_mean_abs", "slip_ratio_max_abs", "distance_travelled", "odometry_error_final",
                 "speed_rmse", "heading_error_final")
@@ -200,6 +336,7 @@ def run(cfg: config_lib.Config, out_dir: str | Path, *, figures: bool | None = N
     (out / "metrics.json").write_text(json.dumps(document, indent=2) + "\n")
     (out / "config.toml").write_text(config_lib.to_toml(cfg.as_dict()))
     arrays = {"time": np.asarray(records.time[0]), "variants": np.asarray(names)}
+    kind = cfg.base["controller"]["kind"]
     for i, name in enumerate(names):
         arrays[f"{name}/pose"] = np.asarray(records.plant.pose[i])
         arrays[f"{name}/body_velocity"] = np.asarray(records.plant.body_velocity[i])
@@ -207,14 +344,23 @@ def run(cfg: config_lib.Config, out_dir: str | Path, *, figures: bool | None = N
         arrays[f"{name}/torque"] = np.asarray(records.control[i])
         arrays[f"{name}/slip_ratio"] = np.asarray(records.output.slip_ratio[i])
         arrays[f"{name}/driving_force"] = np.asarray(records.output.driving_force[i])
-        arrays[f"{name}/reference_speed"] = np.asarray(records.info.reference_speed[i])
-        arrays[f"{name}/measured_speed"] = np.asarray(records.info.measured_speed[i])
-        arrays[f"{name}/odometry"] = _odometry(records, i, cfg.variants[name]["vehicle"]["tread"], exp["control_period"])
+        if kind == "position":
+            for field in records.info._fields:
+                arrays[f"{name}/{field}"] = np.asarray(getattr(records.info, field)[i])
+        else:
+            arrays[f"{name}/reference_speed"] = np.asarray(records.info.reference_speed[i])
+            arrays[f"{name}/measured_speed"] = np.asarray(records.info.measured_speed[i])
+            arrays[f"{name}/odometry"] = _odometry(
+                records, i, cfg.variants[name]["vehicle"]["tread"], exp["control_period"]
+            )
     np.savez_compressed(out / "trajectories.npz", **arrays)
     if figures if figures is not None else cfg.base["output"]["figures"]:
         from jaxtrack import plotting
 
-        plotting.crawler_velocity_figures(arrays, names, out)
+        if kind == "position":
+            plotting.position_figures(arrays, names, out)
+        else:
+            plotting.crawler_velocity_figures(arrays, names, out)
     for name in names:
         if runs[name]["diverged"]:
             log(f"warning: variant {name!r} diverged (non-finite or runaway state); its metrics are null")
@@ -233,6 +379,8 @@ def summary_table(runs: dict) -> str:
         cells = []
         for m in metric_names:
             value = metrics[m]
+            if isinstance(value, dict):
+                value = value["mean"]
             cells.append(("-" if value is None else f"{value}" if isinstance(value, bool) else f"{value:.4g}").rjust(24))
         rows.append(name.ljust(width) + "".join(cells))
     return "\n".join(rows)

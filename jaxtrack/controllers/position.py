@@ -1,0 +1,316 @@
+"""Position control of the tracked vehicle with driving-force control, driving-force distribution and VTVC
+(paper 1, Sections III–IV, Fig. 5) — the whole control system of one vehicle as one ``init``/``step`` component.
+
+Evaluation order of one tick k (measurement y_k; every one-sample delay is named):
+
+1. motor velocities θ̇_i: backward difference of the encoder angles, low-passed at ``velocity_filter_cutoff``
+   (backward Euler);
+2. motor DOBs (Fig. 2, cutoff g_DOB): τ̂_i^dis = Q(τ_{i,k−1} + g J_mn θ̇_i) − g J_mn θ̇_i, with the torque *applied
+   during the last period* τ_{k−1} (one-sample delay, the only causal choice);
+3. TVNN (Fig. 2): v̂_x from (θ̇_r, θ̇_l, a_x, τ̂_r^dis, τ̂_l^dis); ``velocity_source = 1`` replaces it by the
+   slip-blind encoder estimate R(θ̇_r + θ̇_l)/2 (the naive baseline);
+4. heading Kalman filter on gyro and lateral accelerometer (:mod:`jaxtrack.observers.heading`) → φ̂, φ̇̂;
+5. estimated crawler velocities v̂_i = v̂_x ± (W/2) φ̇̂ (eq. 10) and DFOBs (eq. 11, cutoff g_DF) on
+   F_mt,i = τ_{i,k−1}/R with nominal mass J_mn/R²;
+6. response position x^res: dead reckoning x^res_k = x^res_{k−1} + T v̂_x (cos φ̂, sin φ̂), φ^res = φ̂;
+7. WOB in world coordinates (Fig. 6, cutoff g_W, unit nominal mass): ẍ^dis = Q(ẍ^ref_{k−1} + g_W ẋ^res) − g_W ẋ^res
+   with the previous tick's acceleration reference; decomposed (eqs. 25–27) into the translational ^vẍ^dis and the
+   equivalent lateral disturbance ^vÿ^dis by the rotation to vehicle coordinates and S = diag(0, 1, 0);
+8. PD position control (eqs. 23–24) in world coordinates, ẍ^ref_p = K_pp (x^cmd − x^res) + K_pd (ẋ^cmd − ẋ^res)
+   (the heading error wrapped to (−π, π]);
+9. VTVC (eqs. 29–33): φ̇_vt^ref = sat_{±lim}(K_vt ^vÿ^dis / v̂_x), φ̈^ref_v = K_vp (φ̇_vt^ref − φ̇̂), switched by
+   ``vtvc_enabled``; the division is regularised as v̂_x/(v̂_x² + ε²), ε = ``vtvc_speed_floor``;
+10. acceleration reference (eq. 34): ẍ^ref = ẍ^ref_p + ẍ^ref_v + ^vR_w ^vẍ_tr^dis (``wob_compensation`` switches the
+    last term), converted to vehicle coordinates by T: v̇^ref = cos φ̂ ẍ^ref + sin φ̂ ÿ^ref, φ̈^ref;
+11. driving-force distribution: proposed (eqs. 16–22) or the baseline matrix D (eqs. 37–38), selected by
+    ``use_matrix_d`` (see :mod:`jaxtrack.controllers.distribution`);
+12. PI force control on the DFOB estimate (eqs. 35–36), F_mt^ref = K_fp e + K_fi ∫e, e = F^ref − F̂_dr, with
+    conditional-integration anti-windup; τ = sat(R F_mt^ref). The integral is discretised by backward Euler
+    (I_k = I_{k−1} + T e_k, used at tick k): with the DFOB's one-sample input delay the loop
+    C(z) z⁻¹ Q(z) then has its largest closed-loop pole at |z| = 0.91 for Table 3's K_fp = 0.2, K_fi = 500, whereas
+    the forward-Euler integral I_{k−1} gives |z| = 1.13, an unstable force loop (``tests/test_position.py``).
+
+Non-smooth points (for gradients): the torque and VTVC saturations (derivative 0 outside), the weight clipping
+(0 outside [0, 1]), the heading wrap, the encoder floor (in the sensors).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxtrack.controllers import distribution
+from jaxtrack.observers import first_order, heading, tvnn
+from jaxtrack.trajectories import TrajectoryParams, command
+
+
+class PositionParams(NamedTuple):
+    """Gains (Tables 3–4), observer cutoffs, switches and the controller's nominal model; all numeric leaves.
+
+    Fields:
+      position_p, position_d: (3,) K_pp [1/s²], K_pd [1/s] for (x, y, φ).
+      force_p: K_fp [-]; force_i: K_fi [1/s].
+      dob_cutoff, dfob_cutoff, wob_cutoff: [rad/s]; velocity_filter_cutoff: [rad/s].
+      vtvc_gain: K_vt [-]; velocity_p: K_vp [1/s]; vtvc_limit: [rad/s]; vtvc_speed_floor: ε [m/s].
+      vtvc_enabled, wob_compensation, use_matrix_d: switches (0.0 or 1.0).
+      velocity_source: 0.0 TVNN, 1.0 encoder average (naive).
+      turning_rate_floor: [rad/s] regularisation of 1/φ̇ in the turning centre (eqs. 16–17).
+      mass [kg], tread [m], sprocket_radius [m], motor_inertia [kg m²], yaw_inertia [kg m²]: nominal model.
+      torque_limit: [N m]; period: T [s].
+      heading: :class:`~jaxtrack.observers.heading.HeadingParams`; network: :class:`~jaxtrack.observers.tvnn.TVNNParams`;
+      trajectory: :class:`~jaxtrack.trajectories.TrajectoryParams`.
+    """
+
+    position_p: jax.Array
+    position_d: jax.Array
+    force_p: jax.Array
+    force_i: jax.Array
+    dob_cutoff: jax.Array
+    dfob_cutoff: jax.Array
+    wob_cutoff: jax.Array
+    velocity_filter_cutoff: jax.Array
+    vtvc_gain: jax.Array
+    velocity_p: jax.Array
+    vtvc_limit: jax.Array
+    vtvc_speed_floor: jax.Array
+    vtvc_enabled: jax.Array
+    wob_compensation: jax.Array
+    use_matrix_d: jax.Array
+    velocity_source: jax.Array
+    dob_compensation: jax.Array
+    wob_yaw_compensation: jax.Array
+    turning_rate_floor: jax.Array
+    mass: jax.Array
+    tread: jax.Array
+    sprocket_radius: jax.Array
+    motor_inertia: jax.Array
+    yaw_inertia: jax.Array
+    torque_limit: jax.Array
+    period: jax.Array
+    heading: heading.HeadingParams
+    network: tvnn.TVNNParams
+    trajectory: TrajectoryParams
+
+
+class PositionState(NamedTuple):
+    """Controller memory between ticks (see the evaluation order in the module docstring)."""
+
+    previous_angle: jax.Array
+    motor_velocity: jax.Array
+    dob: first_order.LowPassState
+    dfob: first_order.LowPassState
+    wob: first_order.LowPassState
+    heading: heading.HeadingState
+    position_response: jax.Array
+    previous_torque: jax.Array
+    previous_accel_ref: jax.Array
+    force_integral: jax.Array
+
+
+class PositionInfo(NamedTuple):
+    """Recorded per tick: command (3,), response x^res (3,), v̂_x, naive v_x, DOB (2,), force reference and
+    estimate (2,), weights (2,), translational and lateral disturbance, φ̇_vt^ref, acceleration reference
+    (v̇, φ̈)."""
+
+    command: jax.Array
+    response: jax.Array
+    velocity_estimate: jax.Array
+    naive_velocity: jax.Array
+    dob_estimate: jax.Array
+    force_reference: jax.Array
+    force_estimate: jax.Array
+    weights: jax.Array
+    translational_disturbance: jax.Array
+    lateral_disturbance: jax.Array
+    virtual_turning_rate: jax.Array
+    vehicle_accel_ref: jax.Array
+
+
+def motor_velocity_step(previous_filtered, encoder_angle, previous_angle, cutoff, period):
+    """(2,) [rad/s] backward difference of the encoder angles, low-passed at ``cutoff`` (backward Euler)."""
+    raw_velocity = (encoder_angle - previous_angle) / period
+    filter_gain = cutoff * period
+    return (previous_filtered + filter_gain * raw_velocity) / (1.0 + filter_gain)
+
+
+def tvnn_features(motor_velocity, accel_x, dob_estimate):
+    """(5,) the TVNN input vector in the order of :data:`jaxtrack.observers.tvnn.FEATURES`."""
+    return jnp.concatenate([motor_velocity, jnp.reshape(accel_x, (1,)), dob_estimate])
+
+
+def virtual_turning_rate(lateral_disturbance, forward_speed, gain, limit, speed_floor):
+    """φ̇_vt^ref [rad/s] of eqs. (30–31): sat_{±limit}(K_vt ^vÿ^dis / v̂_x), 1/v̂_x regularised as
+    v̂_x / (v̂_x² + ε²) so that it is finite (and odd) through v̂_x = 0."""
+    inverse_speed = forward_speed / (forward_speed**2 + speed_floor**2)
+    return jnp.clip(gain * lateral_disturbance * inverse_speed, -limit, limit)
+
+
+def _wrap(angle):
+    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+
+
+@dataclasses.dataclass(frozen=True)
+class PositionController:
+    """The control system of Fig. 5 as an engine component.
+
+    Attributes (static):
+      observer_method: discretisation of the DOB, DFOB and WOB filters (:data:`first_order.METHODS`).
+      initial_pose: (x, y, φ) the controller believes at t = 0 (the response position starts there).
+    """
+
+    observer_method: str = "tustin"
+    initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def init(self, params: PositionParams, measurement) -> PositionState:
+        dtype = measurement.gyro.dtype
+        zeros2 = jnp.zeros(2, dtype)
+        pose = jnp.asarray(self.initial_pose, dtype)
+        return PositionState(
+            previous_angle=measurement.encoder_angle,
+            motor_velocity=zeros2,
+            dob=first_order.lowpass_init(zeros2),
+            dfob=first_order.lowpass_init(zeros2),
+            wob=first_order.lowpass_init(jnp.zeros(3, dtype)),
+            heading=heading.init(params.heading, pose[2]),
+            position_response=pose[:2],
+            previous_torque=zeros2,
+            previous_accel_ref=jnp.zeros(3, dtype),
+            force_integral=zeros2,
+        )
+
+    def step(self, params: PositionParams, state: PositionState, measurement, time):
+        p = params
+        period = p.period
+        method = self.observer_method
+        # 1. motor velocities
+        motor_velocity = motor_velocity_step(
+            state.motor_velocity, measurement.encoder_angle, state.previous_angle, p.velocity_filter_cutoff, period
+        )
+        # 2. motor DOBs on the torque applied during the last period
+        dob_state, dob_estimate = first_order.disturbance_step(
+            state.dob, state.previous_torque, motor_velocity, p.motor_inertia, p.dob_cutoff, period, method
+        )
+        # 3. translational velocity
+        features = tvnn_features(motor_velocity, measurement.accel[0], dob_estimate)
+        network_velocity = tvnn.apply(p.network, features)
+        naive_velocity = 0.5 * p.sprocket_radius * (motor_velocity[0] + motor_velocity[1])
+        velocity_estimate = jnp.where(p.velocity_source > 0.5, naive_velocity, network_velocity)
+        # 4. heading
+        heading_state = heading.step(p.heading, state.heading, measurement.gyro, measurement.accel[1], velocity_estimate)
+        phi, yaw_rate = heading_state.mean[0], heading_state.mean[1]
+        cos_phi, sin_phi = jnp.cos(phi), jnp.sin(phi)
+        # 5. crawler velocities (eq. 10) and DFOB (eq. 11)
+        half_tread = 0.5 * p.tread
+        crawler_velocity = jnp.stack([velocity_estimate + half_tread * yaw_rate, velocity_estimate - half_tread * yaw_rate])
+        crawler_mass = p.motor_inertia / p.sprocket_radius**2
+        dfob_state, force_estimate = first_order.disturbance_step(
+            state.dfob, state.previous_torque / p.sprocket_radius, crawler_velocity, crawler_mass, p.dfob_cutoff,
+            period, method,
+        )
+        # 6. response position
+        response_velocity = jnp.stack([velocity_estimate * cos_phi, velocity_estimate * sin_phi])
+        position_response = state.position_response + period * response_velocity
+        # 7. WOB and decomposition (eqs. 25–27)
+        wob_state, world_disturbance = first_order.disturbance_step(
+            state.wob, state.previous_accel_ref, jnp.concatenate([response_velocity, yaw_rate[None]]), 1.0,
+            p.wob_cutoff, period, method,
+        )
+        translational = cos_phi * world_disturbance[0] + sin_phi * world_disturbance[1]
+        lateral = -sin_phi * world_disturbance[0] + cos_phi * world_disturbance[1]
+        # 8. PD position control (eqs. 23–24)
+        command_position, command_velocity, _ = command(p.trajectory, time)
+        response = jnp.concatenate([position_response, phi[None]])
+        error = (command_position - response).at[2].set(_wrap(command_position[2] - phi))
+        rate_error = command_velocity - jnp.concatenate([response_velocity, yaw_rate[None]])
+        accel_p = p.position_p * error + p.position_d * rate_error
+        # 9. VTVC (eqs. 29–33)
+        virtual_rate = virtual_turning_rate(lateral, velocity_estimate, p.vtvc_gain, p.vtvc_limit, p.vtvc_speed_floor)
+        yaw_accel_v = p.vtvc_enabled * p.velocity_p * (virtual_rate - yaw_rate)
+        # 10. acceleration reference (eq. 34) and command conversion T
+        world_accel_ref = accel_p[:2] + p.wob_compensation * translational * jnp.stack([cos_phi, sin_phi])
+        yaw_accel_ref = accel_p[2] + yaw_accel_v + p.wob_yaw_compensation * world_disturbance[2]
+        forward_accel_ref = cos_phi * world_accel_ref[0] + sin_phi * world_accel_ref[1]
+        # 11. distribution
+        encoder_speed = naive_velocity
+        force_itc, weights = distribution.turning_centre_forces(
+            forward_accel_ref, yaw_accel_ref, velocity_estimate, encoder_speed, yaw_rate,
+            p.mass, p.tread, p.yaw_inertia, p.turning_rate_floor,
+        )
+        force_d = distribution.matrix_d_forces(
+            forward_accel_ref, yaw_accel_ref, p.mass, p.tread, p.yaw_inertia, p.motor_inertia, p.sprocket_radius
+        )
+        force_reference = jnp.where(p.use_matrix_d > 0.5, force_d, force_itc)
+        # 12. PI force control (eqs. 35–36)
+        force_error = force_reference - force_estimate
+        candidate_integral = state.force_integral + period * force_error
+        unsaturated = p.force_p * force_error + p.force_i * candidate_integral
+        force_limit = p.torque_limit / p.sprocket_radius
+        motor_force = jnp.clip(unsaturated, -force_limit, force_limit)
+        winding_up = (jnp.abs(unsaturated) > force_limit) & (jnp.sign(force_error) == jnp.sign(unsaturated))
+        force_integral = jnp.where(winding_up, state.force_integral, candidate_integral)
+        torque = jnp.clip(
+            motor_force * p.sprocket_radius + p.dob_compensation * dob_estimate, -p.torque_limit, p.torque_limit
+        )
+        new_state = PositionState(
+            measurement.encoder_angle, motor_velocity, dob_state, dfob_state, wob_state, heading_state,
+            position_response, torque, jnp.concatenate([world_accel_ref, yaw_accel_ref[None]]), force_integral,
+        )
+        info = PositionInfo(
+            command_position, response, velocity_estimate, naive_velocity, dob_estimate, force_reference,
+            force_estimate, weights, translational, lateral, virtual_rate, jnp.stack([forward_accel_ref, yaw_accel_ref]),
+        )
+        return new_state, torque, info
+
+
+TABLE_3 = dict(position_p=(100.0, 100.0, 9.0), position_d=(20.0, 20.0, 6.0))
+TABLE_4 = dict(position_p=(100.0, 100.0, 0.0), position_d=(20.0, 20.0, 0.0))
+
+
+def default_params(trajectory: TrajectoryParams, network: tvnn.TVNNParams, dtype=jnp.float32, gains: str = "table4",
+                   **overrides) -> PositionParams:
+    """Table 4 (or ``gains="table3"``) gains and cutoffs; VTVC on, WOB compensation on, proposed distribution.
+
+    Values the paper does not give: motor-velocity filter 188.4 rad/s (the DOB cutoff), VTVC speed floor 0.02 m/s,
+    turning-rate floor 0.05 rad/s, torque limit 1 N m, nominal J_v = m (L² + W²)/12 with L = 0.25 m (the plant's).
+    """
+    mass, tread = 5.3, 0.24
+    values = dict(
+        **(TABLE_3 if gains == "table3" else TABLE_4),
+        force_p=0.2,
+        force_i=500.0,
+        dob_cutoff=188.4,
+        dfob_cutoff=188.4,
+        wob_cutoff=31.4,
+        velocity_filter_cutoff=188.4,
+        vtvc_gain=0.1,
+        velocity_p=1.0,
+        vtvc_limit=10.0,
+        vtvc_speed_floor=0.02,
+        vtvc_enabled=1.0,
+        wob_compensation=1.0,
+        use_matrix_d=0.0,
+        velocity_source=0.0,
+        dob_compensation=0.0,
+        wob_yaw_compensation=0.0,
+        turning_rate_floor=0.05,
+        mass=mass,
+        tread=tread,
+        sprocket_radius=0.05,
+        motor_inertia=3.1e-6,
+        yaw_inertia=mass * (0.25**2 + tread**2) / 12.0,
+        torque_limit=1.0,
+        period=0.003,
+    )
+    heading_params = overrides.pop("heading", None)
+    unknown = set(overrides) - set(values)
+    if unknown:
+        raise ValueError(f"unknown position-controller parameter(s): {', '.join(sorted(unknown))}")
+    values.update(overrides)
+    numeric = {k: jnp.asarray(v, dtype) for k, v in values.items()}
+    if heading_params is None:
+        heading_params = heading.default_params(period=values["period"], dtype=dtype)
+    return PositionParams(**numeric, heading=heading_params, network=tvnn.astype(network, dtype),
+                          trajectory=jax.tree.map(lambda x: jnp.asarray(x, dtype), trajectory))

@@ -1,0 +1,1 @@
+"""Observers: disturbance observers (DOB, DFOB, WOB) and their discretisations."""

@@ -1,0 +1,85 @@
+"""Translational velocity estimation neural network, TVNN (paper 1, Section III-A, Fig. 2).
+
+Two-layer feed-forward network: inputs the two motor velocities θ̇_r, θ̇_l [rad/s], the measured translational
+acceleration a_x [m/s²] and the two DOB disturbance estimates τ̂_r^dis, τ̂_l^dis [N m]; 15 tanh hidden units; a linear
+output, the estimated translational velocity v̂_x [m/s]. Inputs and output are standardised with fixed statistics of
+the training data (MATLAB's ``mapminmax`` plays this role in the paper's toolchain), stored with the weights.
+
+The network is a ``flax.linen`` module; :class:`TVNNParams` carries its parameter pytree and the standardisation,
+and :func:`apply` is a pure function of (params, features), so the network can be batched, differentiated and
+trained end to end through the closed loop.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+FEATURES = ("motor_velocity_right", "motor_velocity_left", "accel_x", "dob_right", "dob_left")
+HIDDEN_UNITS = 15
+
+
+class TVNN(nn.Module):
+    """5 → 15 tanh → 1 linear (Fig. 2), on standardised inputs."""
+
+    hidden_units: int = HIDDEN_UNITS
+
+    @nn.compact
+    def __call__(self, features):
+        hidden = jnp.tanh(nn.Dense(self.hidden_units, name="hidden")(features))
+        return nn.Dense(1, name="output")(hidden)[..., 0]
+
+
+class TVNNParams(NamedTuple):
+    """network: the flax parameter pytree; input_mean, input_scale: (5,); output_mean, output_scale: ()."""
+
+    network: dict
+    input_mean: jax.Array
+    input_scale: jax.Array
+    output_mean: jax.Array
+    output_scale: jax.Array
+
+
+def init(key, input_mean=None, input_scale=None, output_mean=0.0, output_scale=1.0, dtype=jnp.float32) -> TVNNParams:
+    """Randomly initialised network with the given standardisation (defaults: identity)."""
+    network = TVNN().init(key, jnp.zeros(len(FEATURES), dtype))
+    network = jax.tree.map(lambda x: x.astype(dtype), network)
+    input_mean = jnp.zeros(len(FEATURES), dtype) if input_mean is None else jnp.asarray(input_mean, dtype)
+    input_scale = jnp.ones(len(FEATURES), dtype) if input_scale is None else jnp.asarray(input_scale, dtype)
+    return TVNNParams(network, input_mean, input_scale, jnp.asarray(output_mean, dtype), jnp.asarray(output_scale, dtype))
+
+
+def apply(params: TVNNParams, features):
+    """v̂_x [m/s] from features (..., 5) ordered as :data:`FEATURES`."""
+    standardised = (features - params.input_mean) / params.input_scale
+    return params.output_mean + params.output_scale * TVNN().apply(params.network, standardised)
+
+
+def astype(params: TVNNParams, dtype) -> TVNNParams:
+    """Cast every leaf to ``dtype``."""
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype), params)
+
+
+def load(directory, dtype=jnp.float32) -> TVNNParams:
+    """Load a TVNN checkpoint written by ``jaxtrack train-tvnn`` (orbax item ``network`` in ``directory``).
+
+    Raises :class:`~jaxtrack.errors.ParameterError` naming the path when it is missing or unreadable.
+    """
+    from pathlib import Path
+
+    import orbax.checkpoint as ocp
+
+    from jaxtrack.errors import ParameterError
+
+    path = Path(directory).resolve() / "network"
+    if not path.is_dir():
+        raise ParameterError(f"controller.tvnn_checkpoint: no TVNN checkpoint at {str(path.parent)!r} "
+                             "(train one with: jaxtrack train-tvnn experiments/tvnn_training.toml)")
+    try:
+        restored = ocp.StandardCheckpointer().restore(path)
+    except Exception as error:  # orbax raises many types; any of them means an unusable checkpoint
+        raise ParameterError(f"controller.tvnn_checkpoint: cannot read {str(path)!r}: {type(error).__name__}") from None
+    return astype(TVNNParams(**restored), dtype)

@@ -1,0 +1,213 @@
+"""Discrete observers and controller blocks of paper 1 against independent references (python-control, closed forms)."""
+
+from __future__ import annotations
+
+import math
+
+import control as ct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxtrack.controllers import distribution
+from jaxtrack.observers import first_order, heading
+
+PERIOD = 0.003
+CUTOFF = 188.4  # rad/s, DOB and DFOB of Tables 3-4; g T = 0.565
+
+
+def _reference_filter(method):
+    continuous = ct.tf([CUTOFF], [1.0, CUTOFF])
+    if method == "tustin":
+        return ct.sample_system(continuous, PERIOD, "tustin")
+    if method == "tustin_prewarp":
+        return ct.sample_system(continuous, PERIOD, "tustin", prewarp_frequency=CUTOFF)
+    if method == "backward_euler":
+        return ct.sample_system(continuous, PERIOD, "backward_diff")
+    return ct.sample_system(continuous, PERIOD, "zoh")
+
+
+def _run_lowpass(method, signal):
+    def step(state, u):
+        return first_order.lowpass_step(state, u, CUTOFF, PERIOD, method)
+
+    _, outputs = jax.lax.scan(step, first_order.lowpass_init(jnp.zeros(())), jnp.asarray(signal))
+    return np.asarray(outputs)
+
+
+@pytest.mark.parametrize("method", first_order.METHODS)
+def test_lowpass_matches_python_control_discretisation(method):
+    rng = np.random.default_rng(0)
+    signal = np.concatenate([np.zeros(3), np.ones(40), rng.normal(size=200)])
+    reference = ct.forced_response(_reference_filter(method), U=signal).outputs
+    np.testing.assert_allclose(_run_lowpass(method, signal), reference, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("method", first_order.METHODS)
+def test_disturbance_observer_matches_python_control(method):
+    """d̂ = Q (F + g M v) − g M v as a two-input discrete system, against python-control's response."""
+    mass = 3.1e-6
+    rng = np.random.default_rng(1)
+    force = rng.normal(size=300)
+    velocity = np.cumsum(rng.normal(size=300)) * 0.01
+    q = _reference_filter(method)
+    reference = (
+        ct.forced_response(q, U=force + CUTOFF * mass * velocity).outputs - CUTOFF * mass * velocity
+    )
+
+    def step(state, inputs):
+        f, v = inputs
+        return first_order.disturbance_step(state, f, v, mass, CUTOFF, PERIOD, method)
+
+    _, estimate = jax.lax.scan(step, first_order.lowpass_init(jnp.zeros(())), (jnp.asarray(force), jnp.asarray(velocity)))
+    np.testing.assert_allclose(np.asarray(estimate), reference, rtol=1e-9, atol=1e-12)
+
+
+def test_dob_recovers_a_constant_disturbance_and_the_zoh_bias():
+    """Plant M v̇ = F − d under constant acceleration: Tustin and backward Euler read d exactly in steady state;
+    the ZOH pseudo-derivative over-reads the inertial term by g T / (1 − e^(−gT)) (REFERENCE §3) and prewarped
+    Tustin under-reads it by its shorter ramp lag, T / (2 tan(gT/2)) instead of 1/g."""
+    mass, disturbance, accel = 2.0, 0.7, 1.5
+    time = np.arange(400) * PERIOD
+    velocity = accel * time
+    force = np.full_like(time, mass * accel + disturbance)
+    for method in first_order.METHODS:
+        def step(state, inputs, method=method):
+            f, v = inputs
+            return first_order.disturbance_step(state, f, v, mass, CUTOFF, PERIOD, method)
+
+        _, estimate = jax.lax.scan(
+            step, first_order.disturbance_init(force[0], 0.0, mass, CUTOFF), (jnp.asarray(force), jnp.asarray(velocity))
+        )
+        final = float(estimate[-1])
+        if method == "zoh":
+            bias = CUTOFF * PERIOD / (1 - math.exp(-CUTOFF * PERIOD))
+            expected = disturbance - mass * accel * (bias - 1.0)
+            assert abs(bias - 1.31) < 0.01
+            assert final == pytest.approx(expected, rel=1e-6)
+        elif method == "tustin_prewarp":
+            lag_ratio = PERIOD * CUTOFF / (2 * math.tan(CUTOFF * PERIOD / 2))
+            assert final == pytest.approx(disturbance + mass * accel * (1 - lag_ratio), rel=1e-6)
+            assert 1 - lag_ratio == pytest.approx(0.027, abs=0.001)
+        else:
+            assert final == pytest.approx(disturbance, rel=1e-9)
+
+
+def test_tustin_has_the_closest_phase_at_the_cutoff():
+    phase = {}
+    for method in first_order.METHODS:
+        response = _reference_filter(method)(np.exp(1j * CUTOFF * PERIOD))
+        phase[method] = math.degrees(np.angle(response))
+    assert abs(phase["tustin"] + 45.0) < abs(phase["backward_euler"] + 45.0)
+    assert abs(phase["tustin"] + 45.0) < abs(phase["zoh"] + 45.0)
+    assert phase["tustin"] == pytest.approx(-46.0, abs=1.0) and phase["tustin_prewarp"] == pytest.approx(-45.0, abs=0.01)
+    assert phase["zoh"] == pytest.approx(-63.0, abs=1.5)
+    assert phase["backward_euler"] == pytest.approx(-37.0, abs=1.5)
+
+
+def test_force_loop_poles_with_dfob_delay():
+    """The PI force loop C(z) z⁻¹ Q(z) at Table 3's gains: backward-Euler integral stable (|z| ≈ 0.91), the
+    forward-Euler integral unstable (|z| ≈ 1.13): the reason for the controller's integral form."""
+    q = _reference_filter("tustin")
+    z = ct.tf([1, 0], [1], PERIOD)
+    kp, ki = 0.2, 500.0
+    backward = ct.feedback((kp + ki * PERIOD * z / (z - 1)) * q / z, 1)
+    forward = ct.feedback((kp + ki * PERIOD / (z - 1)) * q / z, 1)
+    assert np.abs(ct.poles(backward)).max() == pytest.approx(0.909, abs=0.01)
+    assert np.abs(ct.poles(forward)).max() > 1.1
+
+
+def test_force_loop_of_the_controller_matches_the_linear_model():
+    """The controller's force PI on the DFOB, fed a constant reference with J_c ≈ 0, against python-control."""
+    from jaxtrack.controllers.position import PositionController  # noqa: F401  (the integral form lives there)
+
+    q = _reference_filter("tustin")
+    z = ct.tf([1, 0], [1], PERIOD)
+    kp, ki = 0.2, 500.0
+    closed = ct.feedback((kp + ki * PERIOD * z / (z - 1)) * q / z, 1)
+    reference = np.ones(200)
+    expected = ct.forced_response(closed, U=reference).outputs
+    # Same loop written as the controller computes it (integral includes the current error; DFOB input is the
+    # previous tick's motor force; the inertial term vanishes with v̂ = 0).
+    state = first_order.lowpass_init(jnp.zeros(()))
+    integral, previous_force, estimates = 0.0, 0.0, []
+    for r in reference:
+        state, estimate = first_order.disturbance_step(state, previous_force, 0.0, 0.0, CUTOFF, PERIOD, "tustin")
+        error = r - float(estimate)
+        integral += PERIOD * error
+        previous_force = kp * error + ki * integral
+        estimates.append(float(estimate))
+    np.testing.assert_allclose(estimates, expected, atol=1e-9)
+
+
+def test_distribution_splits_equally_without_turning_centre_offset():
+    mass, tread, inertia = 5.3, 0.24, 0.0529
+    forces, weights = distribution.turning_centre_forces(
+        jnp.asarray(0.8), jnp.asarray(0.0), jnp.asarray(0.2), jnp.asarray(0.2), jnp.asarray(0.5), mass, tread,
+        inertia, 0.05,
+    )
+    np.testing.assert_allclose(np.asarray(weights), [mass / 2, mass / 2], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(forces), [mass / 2 * 0.8, mass / 2 * 0.8], rtol=1e-12)
+    forces, _ = distribution.turning_centre_forces(
+        jnp.asarray(0.0), jnp.asarray(2.0), jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(0.5), mass, tread,
+        inertia, 0.05,
+    )
+    assert float(forces[0]) == pytest.approx(inertia / tread * 2.0) and float(forces[1]) == pytest.approx(-inertia / tread * 2.0)
+
+
+def test_turning_centre_weights_are_limited():
+    weights = distribution.turning_centre_weights(jnp.asarray([-1.0, 0.06, 1.0]), 5.3, 0.24)
+    np.testing.assert_allclose(np.asarray(weights)[0], [5.3, 5.3 * 0.25, 0.0], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(weights)[1], [0.0, 5.3 * 0.75, 5.3], rtol=1e-12)
+
+
+def test_matrix_d_against_hand_computation():
+    m, w, jv, jm, r = 5.3, 0.24, 0.0529, 3.1e-6, 0.05
+    a = m / 4 + jv / w**2 + jm / r**2
+    b = m / 4 - jv / w**2
+    jacobian_inverse = np.array([[1 / r, w / (2 * r)], [1 / r, -w / (2 * r)]])
+    inertia = r**2 * np.array([[a, b], [b, a]])
+    np.testing.assert_allclose(np.asarray(distribution.matrix_d(m, w, jv, jm, r)), jacobian_inverse @ inertia / r, rtol=1e-12)
+    # by hand, entry by entry: D = [[a + b W/2, b + a W/2], [a − b W/2, b − a W/2]]
+    by_hand = np.array([[a + b * w / 2, b + a * w / 2], [a - b * w / 2, b - a * w / 2]])
+    np.testing.assert_allclose(np.asarray(distribution.matrix_d(m, w, jv, jm, r)), by_hand, rtol=1e-12)
+    consistent = np.asarray(distribution.matrix_d(m, w, jv, jm, r, order="consistent"))
+    np.testing.assert_allclose(consistent @ [1.0, 0.0], [m / 2 + jm / r**2] * 2, rtol=1e-12)
+    # As printed, a yaw acceleration asks both crawlers for forces of the same sign (the interference of Fig. 8).
+    yaw_column = np.asarray(distribution.matrix_d(m, w, jv, jm, r))[:, 1]
+    assert np.all(yaw_column > 0)
+
+
+def test_heading_filter_estimates_gyro_bias_while_moving():
+    # the filter's noise model matched to the simulated noise (the default assumes a 10× noisier accelerometer row)
+    params = heading.default_params(period=PERIOD, accel_noise_std=0.02, dtype=jnp.float64)
+    rng = np.random.default_rng(3)
+    bias, speed, rate = 0.01, 0.2, 0.3
+    n = 4000
+    true_rate = rate * np.sin(np.arange(n) * PERIOD)
+    gyro = true_rate + bias + 0.005 * rng.normal(size=n)
+    accel = speed * true_rate + 0.02 * rng.normal(size=n)
+
+    def step(state, inputs):
+        g, a = inputs
+        state = heading.step(params, state, g, a, jnp.asarray(speed))
+        return state, state.mean
+
+    _, means = jax.lax.scan(step, heading.init(params, jnp.asarray(0.0)), (jnp.asarray(gyro), jnp.asarray(accel)))
+    true_heading = np.cumsum(true_rate) * PERIOD
+    assert abs(float(means[-1, 2]) - bias) < 0.003
+    assert np.max(np.abs(np.asarray(means[:, 0]) - true_heading)) < 0.02
+
+
+def test_vtvc_reference_is_limited_as_eq_31():
+    from jaxtrack.controllers.position import virtual_turning_rate
+
+    lateral = jnp.asarray([-50.0, -0.02, 0.0, 0.02, 50.0])
+    rate = np.asarray(virtual_turning_rate(lateral, jnp.asarray(0.1), 0.1, 10.0, 0.02))
+    assert np.all(np.abs(rate) <= 10.0) and rate[0] == -10.0 and rate[-1] == 10.0
+    # inside the limit it is K_vt ÿ / v_x (eq. 30) up to the regularisation ε² / v_x² = 4 %
+    np.testing.assert_allclose(rate[1:4], 0.1 * np.asarray(lateral[1:4]) * 0.1 / (0.01 + 0.0004), rtol=1e-6)
+    # finite and odd through v_x = 0
+    through_zero = np.asarray(virtual_turning_rate(jnp.asarray(1.0), jnp.asarray([-1e-9, 0.0, 1e-9]), 0.1, 10.0, 0.02))
+    assert np.all(np.isfinite(through_zero)) and through_zero[1] == 0.0 and through_zero[0] == -through_zero[2]

@@ -1,0 +1,1 @@
+"""Training drivers of jaxtrack (``jaxtrack train-tvnn``; gradient tuning later): short drivers over pure steps."""
