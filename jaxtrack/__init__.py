@@ -23,8 +23,9 @@ def _expose_host_devices() -> None:
 
 _expose_host_devices()
 
-from jaxtrack import engine, sensors, terrain  # noqa: E402
-from jaxtrack.controllers import crawler_velocity  # noqa: E402
+from jaxtrack import engine, sensors, terrain, trajectories  # noqa: E402
+from jaxtrack.controllers import crawler_velocity, distribution, position  # noqa: E402
+from jaxtrack.observers import first_order, heading, tvnn  # noqa: E402
 from jaxtrack.engine import ClosedLoop, LoopParams, LoopState, Record, batch_rollout, rollout, shard_batch  # noqa: E402
 from jaxtrack.errors import ConfigError, JaxtrackError, ParameterError  # noqa: E402
 from jaxtrack.plants import tracked  # noqa: E402
@@ -48,7 +49,11 @@ __all__ = [
     "__version__",
     "batch_rollout",
     "crawler_velocity",
+    "distribution",
     "engine",
+    "first_order",
+    "heading",
+    "position",
     "rollout",
     "sensors",
     "shard_batch",
@@ -56,4 +61,6 @@ __all__ = [
     "terrain",
     "track_traction",
     "tracked",
+    "trajectories",
+    "tvnn",
 ]
