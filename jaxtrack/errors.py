@@ -18,3 +18,26 @@ class ConfigError(JaxtrackError):
 
 class ParameterError(JaxtrackError):
     """A physical or controller parameter is out of its allowed range, NaN, or of the wrong shape."""
+
+
+def check_ranges(params, ranges: dict, prefix: str) -> None:
+    """Raise a one-line :class:`ParameterError` unless every field ``name`` of the NamedTuple ``params`` named in
+    ``ranges`` ({name: (low, high)}) is finite and inside [low, high] (elementwise for batched leaves; call it on
+    concrete values, outside ``jit``)."""
+    import numpy as np
+
+    for name, (low, high) in ranges.items():
+        value = np.asarray(getattr(params, name), dtype=np.float64)
+        if not np.all(np.isfinite(value)):
+            raise ParameterError(f"{prefix}.{name}: must be finite, got {value.ravel()[:4].tolist()}")
+        if np.any(value < low) or np.any(value > high):
+            bad = value[(value < low) | (value > high)].ravel()[0]
+            raise ParameterError(f"{prefix}.{name}: {bad:g} is outside the allowed range [{low:g}, {high:g}]")
+
+
+def fill_defaults(defaults: dict, overrides: dict, what: str) -> dict:
+    """``defaults`` updated by ``overrides``; an override that names no default raises :class:`ParameterError`."""
+    unknown = set(overrides) - set(defaults)
+    if unknown:
+        raise ParameterError(f"unknown {what} parameter(s): {', '.join(sorted(unknown))}")
+    return {**defaults, **overrides}

@@ -24,9 +24,8 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from jaxtrack.errors import ParameterError
+from jaxtrack.errors import check_ranges, fill_defaults
 
 
 class SensorParams(NamedTuple):
@@ -95,10 +94,7 @@ def default_params(dtype=jnp.float32, **overrides) -> SensorParams:
         camera_rate=60.0,
         camera_noise_std=0.002,
     )
-    unknown = set(overrides) - set(values)
-    if unknown:
-        raise ParameterError(f"unknown sensor parameter(s): {', '.join(sorted(unknown))}")
-    values.update(overrides)
+    values = fill_defaults(values, overrides, "sensor")
     return SensorParams(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
 
 
@@ -115,13 +111,7 @@ PARAM_RANGES = {
 
 def validate_params(params: SensorParams, prefix: str = "sensors") -> SensorParams:
     """Check finiteness and :data:`PARAM_RANGES`; one-line :class:`ParameterError` naming the field."""
-    for name, (low, high) in PARAM_RANGES.items():
-        value = np.asarray(getattr(params, name), dtype=np.float64)
-        if not np.all(np.isfinite(value)):
-            raise ParameterError(f"{prefix}.{name}: must be finite")
-        if np.any(value < low) or np.any(value > high):
-            bad = value[(value < low) | (value > high)].ravel()[0]
-            raise ParameterError(f"{prefix}.{name}: {bad:g} is outside the allowed range [{low:g}, {high:g}]")
+    check_ranges(params, PARAM_RANGES, prefix)
     return params
 
 

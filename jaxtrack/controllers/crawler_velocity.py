@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtrack.errors import ParameterError
+from jaxtrack.errors import ParameterError, check_ranges, fill_defaults
 
 
 class CrawlerVelocityParams(NamedTuple):
@@ -87,13 +87,7 @@ PARAM_RANGES = {
 
 def validate_params(params: CrawlerVelocityParams, prefix: str = "controller") -> CrawlerVelocityParams:
     """Finiteness, :data:`PARAM_RANGES` and turn_start ≤ turn_end; one-line :class:`ParameterError`."""
-    for name, (low, high) in PARAM_RANGES.items():
-        value = np.asarray(getattr(params, name), dtype=np.float64)
-        if not np.all(np.isfinite(value)):
-            raise ParameterError(f"{prefix}.{name}: must be finite")
-        if np.any(value < low) or np.any(value > high):
-            bad = value[(value < low) | (value > high)].ravel()[0]
-            raise ParameterError(f"{prefix}.{name}: {bad:g} is outside the allowed range [{low:g}, {high:g}]")
+    check_ranges(params, PARAM_RANGES, prefix)
     if np.any(np.asarray(params.turn_end) < np.asarray(params.turn_start)):
         raise ParameterError(f"{prefix}.turn_end: must be >= turn_start")
     return params
@@ -160,8 +154,5 @@ def default_params(dtype=jnp.float32, **overrides) -> CrawlerVelocityParams:
         control_period=0.003,
         speed_filter_cutoff=50.0,
     )
-    unknown = set(overrides) - set(values)
-    if unknown:
-        raise ParameterError(f"unknown controller parameter(s): {', '.join(sorted(unknown))}")
-    values.update(overrides)
+    values = fill_defaults(values, overrides, "controller")
     return CrawlerVelocityParams(**{k: jnp.asarray(v, dtype) for k, v in values.items()})

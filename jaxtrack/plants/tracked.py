@@ -81,7 +81,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtrack.errors import ParameterError
+from jaxtrack.errors import ParameterError, check_ranges, fill_defaults
 from jaxtrack.terrain import track_traction
 
 LATERAL_QUADRATURE_NODES = 8
@@ -188,10 +188,7 @@ def default_params(surface_name: str = "concrete", dtype=jnp.float32, **override
         slip_velocity_floor=0.01,
         sliding_velocity_scale=0.01,
     )
-    unknown = set(overrides) - set(values)
-    if unknown:
-        raise ParameterError(f"unknown tracked-vehicle parameter(s): {', '.join(sorted(unknown))}")
-    values.update(overrides)
+    values = fill_defaults(values, overrides, "tracked-vehicle")
     return TrackedParams(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
 
 
@@ -223,13 +220,7 @@ def validate_params(params: TrackedParams, prefix: str = "vehicle") -> TrackedPa
     """
     if not isinstance(params, TrackedParams):
         raise ParameterError(f"{prefix}: expected TrackedParams, got {type(params).__name__}")
-    for name, (low, high) in PARAM_RANGES.items():
-        value = np.asarray(getattr(params, name), dtype=np.float64)
-        if not np.all(np.isfinite(value)):
-            raise ParameterError(f"{prefix}.{name}: must be finite, got {value.ravel()[:4].tolist()}")
-        if np.any(value < low) or np.any(value > high):
-            bad = value[(value < low) | (value > high)].ravel()[0]
-            raise ParameterError(f"{prefix}.{name}: {bad:g} is outside the allowed range [{low:g}, {high:g}]")
+    check_ranges(params, PARAM_RANGES, prefix)
     return params
 
 
