@@ -60,6 +60,17 @@ def _plant_and_sensors(resolved: dict):
     return plant_params, sensor_params
 
 
+def _tracked_loop(controller, exp: dict) -> engine.ClosedLoop:
+    """The tracked vehicle and its sensors closed by ``controller`` at the experiment's rates."""
+    return engine.ClosedLoop(
+        tracked.TrackedVehicle(),
+        sensors.TrackedSensors(),
+        controller,
+        control_period=float(exp["control_period"]),
+        substeps=int(exp["substeps"]),
+    )
+
+
 def _num_steps(exp: dict) -> int:
     num_steps = int(round(exp["duration"] / exp["control_period"]))
     if num_steps < 1:
@@ -88,13 +99,7 @@ def build_variant(resolved: dict, config_dir: Path | None = None) -> Built:
         **resolved["reference"],
     )
     crawler_velocity.validate_params(controller_params)
-    loop = engine.ClosedLoop(
-        tracked.TrackedVehicle(),
-        sensors.TrackedSensors(),
-        crawler_velocity.CrawlerVelocityController(),
-        control_period=float(exp["control_period"]),
-        substeps=int(exp["substeps"]),
-    )
+    loop = _tracked_loop(crawler_velocity.CrawlerVelocityController(), exp)
     init = resolved["initial"]
     initial_state = tracked.rest_state((init["x"], init["y"], init["phi"]), dtype)
     return Built(loop, engine.LoopParams(plant_params, sensor_params, controller_params), initial_state, _num_steps(exp))
@@ -155,13 +160,7 @@ def _build_position(resolved: dict, config_dir: Path) -> Built:
         period=exp["control_period"],
         heading=heading.default_params(exp["control_period"], sensors_cfg["gyro_noise_std"], dtype=dtype),
     )
-    loop = engine.ClosedLoop(
-        tracked.TrackedVehicle(),
-        sensors.TrackedSensors(),
-        position.PositionController(observer_method=ctrl["observer_method"], initial_pose=pose),
-        control_period=float(exp["control_period"]),
-        substeps=int(exp["substeps"]),
-    )
+    loop = _tracked_loop(position.PositionController(observer_method=ctrl["observer_method"], initial_pose=pose), exp)
     initial_state = tracked.rest_state(pose, dtype)
     return Built(loop, engine.LoopParams(plant_params, sensor_params, controller_params), initial_state, _num_steps(exp))
 

@@ -242,6 +242,8 @@ class PositionController:
         force_d = distribution.matrix_d_forces(
             forward_accel_ref, yaw_accel_ref, p.mass, p.tread, p.yaw_inertia, p.motor_inertia, p.sprocket_radius
         )
+        # Both distributions are evaluated (a few flops) so that the choice stays a numeric leaf: the variants
+        # "itc" and "matrix_d" then run side by side in one vmapped batch.
         force_reference = jnp.where(p.use_matrix_d > 0.5, force_d, force_itc)
         # 12. PI force control (eqs. 35–36)
         force_error = force_reference - force_estimate
