@@ -18,6 +18,7 @@ EPILOG = """examples:
   jaxtrack config --schema                                              (every key with unit and range)
   jaxtrack train-tvnn experiments/tvnn_training.toml                    (re-create experiments/tvnn)
   jaxtrack bench --quick
+  jaxtrack wheel --soil lete_sand --load 80 --slips 0,0.1,0.2,0.4 --json   (single wheel on soil)
 """
 
 
@@ -82,6 +83,17 @@ def build_parser() -> argparse.ArgumentParser:
     from jaxtrack import bench as bench_module
 
     bench_module.add_arguments(bench)
+
+    wheel = commands.add_parser(
+        "wheel",
+        help="single-wheel testbed: rigid wheel on soil (Wong–Reece) over a slip sweep",
+        description="Solve the vertical balance of a rigid wheel on a soil preset or inline Bekker–Wong parameters "
+        "at each slip and print drawbar pull, driving torque, sinkage and entry angle (table or --json, SI units); "
+        "plot them to --plot.",
+    )
+    from jaxtrack import wheel_cli
+
+    wheel_cli.add_arguments(wheel)
     return parser
 
 
@@ -123,6 +135,10 @@ def main(argv: list[str] | None = None) -> int:
 
             train_tvnn.run(args.config, args.set)
             return 0
+        if args.command == "wheel":
+            from jaxtrack import wheel_cli
+
+            return wheel_cli.run(args)
         from jaxtrack import bench
 
         return bench.run(args)
