@@ -23,8 +23,8 @@ def _expose_host_devices() -> None:
 
 _expose_host_devices()
 
-from jaxtrack import engine, sensors, terrain, trajectories  # noqa: E402
-from jaxtrack.controllers import crawler_velocity, distribution, position  # noqa: E402
+from jaxtrack import engine, sensors, terramechanics, terrain, trajectories  # noqa: E402
+from jaxtrack.controllers import adrc, crawler_velocity, distribution, position  # noqa: E402
 from jaxtrack.observers import first_order, heading, tvnn  # noqa: E402
 from jaxtrack.engine import ClosedLoop, LoopParams, LoopState, Record, batch_rollout, rollout, shard_batch  # noqa: E402
 from jaxtrack.errors import ConfigError, JaxtrackError, ParameterError  # noqa: E402
@@ -47,6 +47,7 @@ __all__ = [
     "TrackedState",
     "TrackedVehicle",
     "__version__",
+    "adrc",
     "batch_rollout",
     "crawler_velocity",
     "distribution",
@@ -59,6 +60,7 @@ __all__ = [
     "shard_batch",
     "state_derivative",
     "terrain",
+    "terramechanics",
     "track_traction",
     "tracked",
     "trajectories",

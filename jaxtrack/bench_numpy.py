@@ -84,6 +84,7 @@ class SensorState(NamedTuple):
     accel_bias: np.ndarray
     camera_position: np.ndarray
     camera_frame: np.ndarray
+    gyro_offset: np.ndarray
 
 
 class Measurement(NamedTuple):
@@ -94,6 +95,7 @@ class Measurement(NamedTuple):
     accel: np.ndarray
     camera_position: np.ndarray
     camera_fresh: np.ndarray
+    gyro_offset: np.ndarray
 
 
 class ControllerState(NamedTuple):
@@ -379,7 +381,9 @@ def sensors_init(p, state: PlantState, rng: np.random.Generator, dtype) -> Senso
     camera = np.stack([state.x, state.y], axis=-1) + _pair(_param(p, "camera_noise_std", dtype)) * rng.standard_normal(
         (batch, 2), dtype
     )
-    return SensorState(gyro_bias, accel_bias, camera, np.zeros(batch, np.int32))
+    calibration_std = _param(p, "gyro_noise_std", dtype) / np.sqrt(_param(p, "gyro_calibration_samples", dtype))
+    gyro_offset = gyro_bias + calibration_std * rng.standard_normal(batch, dtype)
+    return SensorState(gyro_bias, accel_bias, camera, np.zeros(batch, np.int32), gyro_offset)
 
 
 def encoder(p, angle, dtype):
@@ -402,8 +406,8 @@ def sensors_step(p, s: SensorState, state: PlantState, output: PlantOutput, time
         _param(p, "camera_noise_std", dtype)
     ) * rng.standard_normal((batch, 2), dtype)
     camera = np.where(fresh[:, None], new_position, s.camera_position)
-    new_state = SensorState(s.gyro_bias, s.accel_bias, camera, np.maximum(frame, s.camera_frame))
-    return new_state, Measurement(encoder_angle, gyro, accel, camera, fresh.astype(dtype))
+    new_state = s._replace(camera_position=camera, camera_frame=np.maximum(frame, s.camera_frame))
+    return new_state, Measurement(encoder_angle, gyro, accel, camera, fresh.astype(dtype), s.gyro_offset)
 
 
 class ControllerConstants:

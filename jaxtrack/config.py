@@ -112,6 +112,7 @@ COMMON_SCHEMA: dict[str, dict[str, Field]] = {
         "accel_bias_std": _f(0.02, "m/s^2", 0.0, 100.0),
         "camera_rate": _f(60.0, "Hz", 1e-3, 1e4, "camera frame rate (Table 2)"),
         "camera_noise_std": _f(0.002, "m", 0.0, 10.0),
+        "gyro_calibration_samples": _f(500.0, "samples", 1.0, 1e9, "gyro samples averaged at standstill before the run"),
     },
 }
 
@@ -150,7 +151,11 @@ KIND_SCHEMAS["position"] = {
         "velocity_p": _f(1.0, "1/s", 0.0, 1e4, "K_vp"),
         "vtvc_limit": _f(10.0, "rad/s", 0.0, 1e3, "limit of the virtual-turning velocity"),
         "vtvc_speed_floor": _f(0.02, "m/s", 1e-6, 10.0, "regularisation of 1/v_x in eq. 30"),
-        "turning_rate_floor": _f(0.05, "rad/s", 1e-6, 10.0, "regularisation of 1/phi_dot in eqs. 16-17"),
+        "turning_rate_floor": _f(0.3, "rad/s", 1e-6, 10.0, "regularisation of 1/phi_dot in eqs. 16-17"),
+        "velocity_fusion_cutoff": _f(20.0, "rad/s", 1e-3, 1e5, "g_v of the TVNN-accelerometer complementary filter "
+                                     "(not in the paper; large = raw TVNN)"),
+        "traction_limit": _f(13.0, "N", 1e-3, 1e5, "largest driving force per crawler asked of the ground "
+                             "(not in the paper; large = torque limit only)"),
         "wob_compensation": _bool(True, "feed back the WOB's translational disturbance (eq. 34)"),
         "wob_yaw_compensation": _bool(False, "also compensate the WOB's yaw disturbance (not in the paper)"),
         "dob_compensation": _bool(False, "add the motor DOB estimate to the motor torque"),
@@ -160,7 +165,8 @@ KIND_SCHEMAS["position"] = {
         "tvnn_checkpoint": Field("str", "tvnn", help="TVNN checkpoint directory (relative to the config file's folder "
                                  "or absolute; 'tvnn' is the shipped network)"),
         "torque_limit": _f(1.0, "N m", 1e-6, 1e5, "sprocket torque saturation"),
-        "yaw_inertia": _f(None, "kg m^2", 1e-9, 1e6, "nominal J_v; default the plant's"),
+        "yaw_inertia": _f(2.0, "kg m^2", 1e-9, 1e6, "nominal (virtual) J_v of the distribution, eq. 20; the paper "
+                          "gives none (the physical value is 0.053)"),
     },
     "trajectory": {
         "name": _choice("circle", ("turning", "linear", "quadratic", "circle"), "position command (Table 5, Sec. V)"),

@@ -151,6 +151,8 @@ def _build_position(resolved: dict, config_dir: Path) -> Built:
         use_matrix_d=1.0 if ctrl["distribution"] == "matrix_d" else 0.0,
         velocity_source=1.0 if ctrl["velocity_source"] == "encoder" else 0.0,
         turning_rate_floor=ctrl["turning_rate_floor"],
+        velocity_fusion_cutoff=ctrl["velocity_fusion_cutoff"],
+        traction_limit=ctrl["traction_limit"],
         mass=vehicle["mass"],
         tread=vehicle["tread"],
         sprocket_radius=vehicle["sprocket_radius"],
@@ -158,7 +160,8 @@ def _build_position(resolved: dict, config_dir: Path) -> Built:
         yaw_inertia=yaw_inertia,
         torque_limit=ctrl["torque_limit"],
         period=exp["control_period"],
-        heading=heading.default_params(exp["control_period"], sensors_cfg["gyro_noise_std"], dtype=dtype),
+        heading=heading.default_params(exp["control_period"], sensors_cfg["gyro_noise_std"],
+                                       calibration_samples=sensors_cfg["gyro_calibration_samples"], dtype=dtype),
     )
     loop = _tracked_loop(position.PositionController(observer_method=ctrl["observer_method"], initial_pose=pose), exp)
     initial_state = tracked.rest_state(pose, dtype)
@@ -210,8 +213,9 @@ def _odometry(records, index: int, tread: float, dt: float):
 
 
 POSITION_METRICS = ("positioning_error", "self_position_error", "heading_rmse", "lateral_error_max",
-                    "slip_ratio_mean_abs", "tvnn_velocity_rmse", "naive_velocity_rmse", "mean_speed",
-                    "force_opposite_sign_fraction")
+                    "slip_ratio_mean_abs", "tvnn_velocity_rmse", "naive_velocity_rmse", "velocity_estimate_rmse",
+                    "mean_speed",
+                    "force_opposite_sign_fraction", "force_correlation")
 
 
 def _stats(values) -> dict:
@@ -226,9 +230,13 @@ def position_metrics(records, index: int, resolved: dict, is_diverged: bool) -> 
     heading_rmse: against the commanded heading where the trajectory commands one (turning, or heading_from_path),
     else against the command path's tangent; lateral_error_max: largest |true − command| component across the
     command path's tangent (across the commanded heading when the command does not move); slip_ratio_mean_abs:
-    mean |λ| of both crawlers; tvnn_velocity_rmse / naive_velocity_rmse: v̂_x of the TVNN / R(θ̇_r + θ̇_l)/2
-    against the true v_x; force_opposite_sign_fraction: share of samples after the first second in which the two
-    crawler driving forces have opposite signs (the decoupling of Figs. 8–9).
+    mean |λ| of both crawlers; tvnn_velocity_rmse / naive_velocity_rmse: the TVNN's own output v_x^NN /
+    R(θ̇_r + θ̇_l)/2 against the true v_x; velocity_estimate_rmse: the v̂_x the loop uses (the TVNN or encoder
+    estimate fused with the accelerometer, :mod:`jaxtrack.controllers.position` step 3);
+    force_opposite_sign_fraction: share of samples after the first second in which the two
+    crawler driving forces have opposite signs (the decoupling of Figs. 8–9); force_correlation: Pearson correlation
+    of the two crawler driving forces over the same samples (near +1: they move together, the interference of
+    Fig. 8).
     """
     if is_diverged:
         return {**{k: None for k in POSITION_METRICS}, "diverged": True}
@@ -255,10 +263,14 @@ def position_metrics(records, index: int, resolved: dict, is_diverged: bool) -> 
         "heading_rmse": float(np.sqrt(np.mean(heading_error**2))),
         "lateral_error_max": float(np.max(np.abs(lateral))),
         "slip_ratio_mean_abs": float(np.mean(np.abs(np.asarray(records.output.slip_ratio[index])))),
-        "tvnn_velocity_rmse": float(np.sqrt(np.mean((np.asarray(info.velocity_estimate[index]) - true_speed) ** 2))),
+        "tvnn_velocity_rmse": float(np.sqrt(np.mean((np.asarray(info.network_velocity[index]) - true_speed) ** 2))),
+        "velocity_estimate_rmse": float(
+            np.sqrt(np.mean((np.asarray(info.velocity_estimate[index]) - true_speed) ** 2))
+        ),
         "naive_velocity_rmse": float(np.sqrt(np.mean((np.asarray(info.naive_velocity[index]) - true_speed) ** 2))),
         "mean_speed": float(np.mean(np.abs(true_speed))),
         "force_opposite_sign_fraction": float(np.mean(force[after, 0] * force[after, 1] < 0)),
+        "force_correlation": float(np.corrcoef(force[after, 0], force[after, 1])[0, 1]),
         "diverged": False,
     }
 

@@ -7,6 +7,10 @@ step, derived as ``fold_in(rollout_key, step_index)``), so a rollout is reproduc
   taken as counts per sprocket revolution, no ×4 quadrature decoding assumed), floor quantisation.
 * IMU: gyro ω_m = φ̇ + b_g + n_g and accelerometer a_m = (a_x, a_y) + b_a + n_a in the vehicle frame. Biases are
   constant per rollout, drawn at :func:`init` from N(0, bias_std²); noises are white, N(0, noise_std²) per sample.
+  Before a run the vehicle stands still while the gyro is averaged over ``gyro_calibration_samples`` samples (the
+  usual start-up calibration of a MEMS gyro): the controller receives that average, b_g + N(0, σ_g²/N), as
+  ``gyro_offset``. The paper does not describe its IMU calibration; without one a 0.002 rad/s bias alone turns the
+  dead-reckoned heading by 0.04 rad in 20 s, which by itself exceeds Table 7's self-position errors.
   The accelerometer reads the specific force averaged over the previous control period (the engine averages the
   plant sub-step outputs), i.e. an ideal anti-aliasing filter with a one-period delay.
 * Camera: the world position (x, y) of the marker at 60 fps with N(0, noise_std²) noise per axis. A frame is taken
@@ -39,6 +43,7 @@ class SensorParams(NamedTuple):
       accel_bias_std: [m/s²] std of the constant bias per axis.
       camera_rate: [Hz] frame rate (Table 2: 60).
       camera_noise_std: [m] position noise per axis.
+      gyro_calibration_samples: [-] gyro samples averaged at standstill before the run.
     """
 
     counts_per_rev: jax.Array
@@ -48,6 +53,7 @@ class SensorParams(NamedTuple):
     accel_bias_std: jax.Array
     camera_rate: jax.Array
     camera_noise_std: jax.Array
+    gyro_calibration_samples: jax.Array
 
 
 class SensorState(NamedTuple):
@@ -56,12 +62,14 @@ class SensorState(NamedTuple):
     Fields:
       gyro_bias: () [rad/s]; accel_bias: (2,) [m/s²]; camera_position: (2,) [m] last frame (world);
       camera_frame: () int32 index of the last frame taken.
+      gyro_offset: () [rad/s] the start-up calibration average of the gyro (b_g + N(0, σ_g²/N)).
     """
 
     gyro_bias: jax.Array
     accel_bias: jax.Array
     camera_position: jax.Array
     camera_frame: jax.Array
+    gyro_offset: jax.Array
 
 
 class Measurement(NamedTuple):
@@ -73,6 +81,7 @@ class Measurement(NamedTuple):
       accel: (2,) [m/s²] measured specific force (vehicle frame).
       camera_position: (2,) [m] latest camera position (world frame).
       camera_fresh: () 1.0 if the camera frame is new at this tick, else 0.0.
+      gyro_offset: () [rad/s] the gyro's start-up calibration (constant over the run).
     """
 
     encoder_angle: jax.Array
@@ -80,6 +89,7 @@ class Measurement(NamedTuple):
     accel: jax.Array
     camera_position: jax.Array
     camera_fresh: jax.Array
+    gyro_offset: jax.Array
 
 
 def default_params(dtype=jnp.float32, **overrides) -> SensorParams:
@@ -93,6 +103,7 @@ def default_params(dtype=jnp.float32, **overrides) -> SensorParams:
         accel_bias_std=0.02,
         camera_rate=60.0,
         camera_noise_std=0.002,
+        gyro_calibration_samples=500.0,
     )
     values = fill_defaults(values, overrides, "sensor")
     return SensorParams(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
@@ -106,6 +117,7 @@ PARAM_RANGES = {
     "accel_bias_std": (0.0, 100.0),
     "camera_rate": (1e-3, 1e4),
     "camera_noise_std": (0.0, 10.0),
+    "gyro_calibration_samples": (1.0, 1e9),
 }
 
 
@@ -122,13 +134,16 @@ def quantise_angle(angle, counts_per_rev):
 
 
 def init(params: SensorParams, plant_state, key) -> SensorState:
-    """Draw the per-rollout biases and take the first camera frame (frame 0 at t = 0)."""
+    """Draw the per-rollout biases, calibrate the gyro at standstill and take the first camera frame (frame 0 at
+    t = 0)."""
     dtype = plant_state.pose.dtype
-    k_gyro, k_accel, k_camera = jax.random.split(key, 3)
+    k_gyro, k_accel, k_camera, k_calibration = jax.random.split(key, 4)
     gyro_bias = params.gyro_bias_std * jax.random.normal(k_gyro, (), dtype)
     accel_bias = params.accel_bias_std * jax.random.normal(k_accel, (2,), dtype)
     camera = plant_state.pose[:2] + params.camera_noise_std * jax.random.normal(k_camera, (2,), dtype)
-    return SensorState(gyro_bias, accel_bias, camera, jnp.zeros((), jnp.int32))
+    calibration_std = params.gyro_noise_std / jnp.sqrt(params.gyro_calibration_samples)
+    gyro_offset = gyro_bias + calibration_std * jax.random.normal(k_calibration, (), dtype)
+    return SensorState(gyro_bias, accel_bias, camera, jnp.zeros((), jnp.int32), gyro_offset)
 
 
 def step(params: SensorParams, state: SensorState, plant_state, plant_output, time, key):
@@ -156,8 +171,8 @@ def step(params: SensorParams, state: SensorState, plant_state, plant_output, ti
     fresh = frame > state.camera_frame
     new_position = plant_state.pose[:2] + params.camera_noise_std * jax.random.normal(k_camera, (2,), dtype)
     camera = jnp.where(fresh, new_position, state.camera_position)
-    new_state = SensorState(state.gyro_bias, state.accel_bias, camera, jnp.maximum(frame, state.camera_frame))
-    return new_state, Measurement(encoder, gyro, accel, camera, fresh.astype(dtype))
+    new_state = state._replace(camera_position=camera, camera_frame=jnp.maximum(frame, state.camera_frame))
+    return new_state, Measurement(encoder, gyro, accel, camera, fresh.astype(dtype), state.gyro_offset)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -180,8 +180,10 @@ def test_matrix_d_against_hand_computation():
 
 
 def test_heading_filter_estimates_gyro_bias_while_moving():
-    # the filter's noise model matched to the simulated noise (the default assumes a 10× noisier accelerometer row)
+    # the filter's noise model matched to the simulated noise (the default assumes a 10× noisier accelerometer row),
+    # and an uncalibrated gyro (bias prior 0.01 rad/s instead of the start-up calibration's σ_g/√N)
     params = heading.default_params(period=PERIOD, accel_noise_std=0.02, dtype=jnp.float64)
+    params = params._replace(initial_bias_var=jnp.asarray(0.01**2, jnp.float64))
     rng = np.random.default_rng(3)
     bias, speed, rate = 0.01, 0.2, 0.3
     n = 4000
@@ -211,3 +213,38 @@ def test_vtvc_reference_is_limited_as_eq_31():
     # finite and odd through v_x = 0
     through_zero = np.asarray(virtual_turning_rate(jnp.asarray(1.0), jnp.asarray([-1e-9, 0.0, 1e-9]), 0.1, 10.0, 0.02))
     assert np.all(np.isfinite(through_zero)) and through_zero[1] == 0.0 and through_zero[0] == -through_zero[2]
+
+
+def test_velocity_fusion_removes_accelerometer_bias_and_has_the_designed_poles():
+    """The TVNN–accelerometer complementary filter (position controller, step 3): a constant accelerometer offset
+    leaves no velocity error in steady state (it is estimated), and the discrete error dynamics have a double pole
+    at ≈ exp(−g T) (python-control on the filter's own state-space form, built from one-step responses)."""
+    from jaxtrack.controllers.position import fuse_velocity
+
+    cutoff, period, offset, speed = 20.0, 0.003, 0.05, 0.3
+
+    def step(carry, _):
+        velocity, bias = fuse_velocity(carry[0], carry[1], jnp.asarray(speed), jnp.asarray(offset), cutoff, period)
+        return (velocity, bias), None
+
+    (velocity, bias), _ = jax.lax.scan(step, (jnp.asarray(0.0), jnp.asarray(0.0)), None, length=3000)
+    assert abs(float(velocity) - speed) < 1e-9 and abs(float(bias) - offset) < 1e-9
+
+    # State-space matrices from unit responses of the (linear) update: x = (v, b), u = (v_source, a_x).
+    def update(x, u):
+        return jnp.stack(fuse_velocity(x[0], x[1], u[0], u[1], cutoff, period))
+
+    zero2 = jnp.zeros(2)
+    a_matrix = np.stack([np.asarray(update(e, zero2)) for e in np.eye(2)], axis=1)
+    b_matrix = np.stack([np.asarray(update(zero2, e)) for e in np.eye(2)], axis=1)
+    system = ct.ss(a_matrix, b_matrix, np.eye(2), np.zeros((2, 2)), period)
+    poles = np.sort(system.poles().real)
+    assert np.all(np.abs(system.poles()) < 1.0)
+    gt = cutoff * period
+    expected = np.sort(np.roots([1.0, -(2.0 - 2.0 * gt - gt**2), 1.0 - 2.0 * gt]).real)
+    np.testing.assert_allclose(poles, expected, atol=1e-6)
+    assert abs(0.5 * (poles[1] - poles[0]) - gt**1.5) < gt**2
+    # DC gain: v̂ follows v_source with gain 1 and ignores a constant a_x (which goes to the bias state).
+    dc = np.asarray(system.dcgain())
+    np.testing.assert_allclose(dc[0], [1.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(dc[1], [0.0, 1.0], atol=1e-9)

@@ -38,7 +38,9 @@ def test_bad_position_input_is_one_line_error(tmp_path, capsys, override, named)
 
 def test_turning_proposed_distribution_decouples_the_crawlers(tmp_path, capsys):
     """Figs. 8–9: with the ITC distribution the heading RMS error is at most a third of matrix D's and the two
-    crawler forces take opposite signs during the turn; with D they move together."""
+    crawler forces take opposite signs during the turn; with D they move together (positively correlated: D as
+    printed also maps forward-acceleration demands to opposite-sign forces, so its forces change sign often while
+    still rising and falling together)."""
     code, _, err = _main(capsys, "run", TURNING, "--out", tmp_path, "--no-figures")
     assert code == 0, err
     runs = json.loads((tmp_path / "metrics.json").read_text())["runs"]
@@ -46,5 +48,46 @@ def test_turning_proposed_distribution_decouples_the_crawlers(tmp_path, capsys):
     assert not itc["diverged"] and not matrix_d["diverged"]
     assert itc["heading_rmse"] <= matrix_d["heading_rmse"] / 3
     assert itc["force_opposite_sign_fraction"] > 0.5
-    assert matrix_d["force_opposite_sign_fraction"] < 0.1
+    assert matrix_d["force_correlation"] > 0.5
+    assert matrix_d["force_correlation"] > itc["force_correlation"] + 0.3
     assert itc["slip_ratio_mean_abs"] >= 0.05
+
+
+def _run_metrics(tmp_path, capsys, config, *overrides):
+    sets = [item for override in overrides for item in ("--set", override)]
+    code, _, err = _main(capsys, "run", ROOT / "experiments" / config, "--out", tmp_path, "--no-figures", *sets)
+    assert code == 0, err
+    return json.loads((tmp_path / "metrics.json").read_text())["runs"]
+
+
+@pytest.mark.parametrize("surface", ["firm_sand", "carpet"])
+def test_circle_meets_tables_6_and_7_with_slip(tmp_path, capsys, surface):
+    """Table 6–7 circle (20 s, Table 4 gains): mean positioning error ≤ 0.028 m and mean self-position error
+    ≤ 0.017 m while the crawlers slip (mean |λ| ≥ 0.05); the TVNN's own v_x has an RMS error below 10 % of the mean
+    speed and beats the slip-blind encoder estimate. On the default surface and on carpet."""
+    run = _run_metrics(tmp_path, capsys, "circle.toml", f"terrain.surface={surface}")["proposed"]
+    assert not run["diverged"]
+    assert run["slip_ratio_mean_abs"] >= 0.05
+    assert run["positioning_error"]["mean"] <= 0.028
+    assert run["self_position_error"]["mean"] <= 0.017
+    assert run["tvnn_velocity_rmse"] < 0.1 * run["mean_speed"]
+    assert run["tvnn_velocity_rmse"] < run["naive_velocity_rmse"]
+
+
+@pytest.mark.parametrize("surface", ["firm_sand", "carpet"])
+def test_quadratic_meets_tables_6_and_7(tmp_path, capsys, surface):
+    """Table 6–7 quadratic curve: mean positioning error ≤ 0.023 m, mean self-position error ≤ 0.017 m. (Its mean
+    slip on these surfaces is 0.02–0.03, below the issue's 0.05: see the issue note.)"""
+    run = _run_metrics(tmp_path, capsys, "quadratic.toml", f"terrain.surface={surface}")["proposed"]
+    assert not run["diverged"]
+    assert run["positioning_error"]["mean"] <= 0.023
+    assert run["self_position_error"]["mean"] <= 0.017
+    assert run["tvnn_velocity_rmse"] < 0.1 * run["mean_speed"]
+
+
+@pytest.mark.parametrize("surface", ["firm_sand", "carpet"])
+def test_vtvc_lowers_the_lateral_error_of_the_linear_run(tmp_path, capsys, surface):
+    """Figs. 10–11: started away from the command, VTVC lowers the maximum lateral error by at least 30 %."""
+    runs = _run_metrics(tmp_path, capsys, "linear_vtvc.toml", f"terrain.surface={surface}")
+    assert not runs["vtvc"]["diverged"] and not runs["no_vtvc"]["diverged"]
+    assert runs["vtvc"]["lateral_error_max"] <= 0.7 * runs["no_vtvc"]["lateral_error_max"]

@@ -177,6 +177,10 @@ def test_imu_bias_and_noise_have_their_stds():
     _, measurement = step(params, one_state, plant, output, jnp.asarray(0.0, F64), keys)
     gyro_noise = np.asarray(measurement.gyro) - float(one_state.gyro_bias)
     assert abs(gyro_noise.std() / 0.005 - 1) < 0.06
+    # The start-up calibration: the mean of N gyro samples at standstill misses the bias by σ_g/√N.
+    calibration_error = np.asarray(states.gyro_offset - states.gyro_bias)
+    assert abs(calibration_error.std() / (0.005 / np.sqrt(500.0)) - 1) < 0.06
+    np.testing.assert_array_equal(np.asarray(measurement.gyro_offset), float(one_state.gyro_offset))
 
 
 def test_validate_sensor_params_names_the_field():

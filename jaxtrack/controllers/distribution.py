@@ -3,7 +3,11 @@
 Proposed distribution from the instantaneous turning centre (ITC). The ITC in vehicle coordinates (eqs. 16–17) is
 ^v x_ic = −v_y/φ̇ and ^v y_ic = v_x/φ̇ − (v_r + v_l)/(2φ̇); the controller knows v_x as the TVNN estimate and
 (v_r + v_l)/2 as the encoder crawler speed, so y_ic measures the longitudinal slip during a turn. 1/φ̇ is
-regularised as φ̇/(φ̇² + ε²) (y_ic → 0 when not turning). The forces of eq. (20) without its second, disturbance
+regularised as φ̇/(φ̇² + ε²) (y_ic → 0 when not turning). Eq. (17) is singular at φ̇ = 0, and the regularised
+gain from the slip speed v_x − (v_r + v_l)/2 to y_ic peaks at 1/(2ε): with ε = 0.05 rad/s a 1 cm/s slip speed
+moves y_ic by 0.1 m (0.4 W) on gyro noise alone in straight driving, and the forward force jumps between the
+crawlers; the controller default ε = 0.3 rad/s (``turning_rate_floor``) keeps the weights still there and leaves
+turns above ~0.5 rad/s nearly untouched. The forces of eq. (20) without its second, disturbance
 term (which the paper leaves to the WOB) are
 
     F_r = w_r v̇ + (J_v/W) φ̈,   F_l = w_l v̇ − (J_v/W) φ̈,

@@ -7,8 +7,19 @@ Evaluation order of one tick k (measurement y_k; every one-sample delay is named
    (backward Euler);
 2. motor DOBs (Fig. 2, cutoff g_DOB): τ̂_i^dis = Q(τ_{i,k−1} + g J_mn θ̇_i) − g J_mn θ̇_i, with the torque *applied
    during the last period* τ_{k−1} (one-sample delay, the only causal choice);
-3. TVNN (Fig. 2): v̂_x from (θ̇_r, θ̇_l, a_x, τ̂_r^dis, τ̂_l^dis); ``velocity_source = 1`` replaces it by the
-   slip-blind encoder estimate R(θ̇_r + θ̇_l)/2 (the naive baseline);
+3. TVNN (Fig. 2): v_x^NN from (θ̇_r, θ̇_l, a_x, τ̂_r^dis, τ̂_l^dis); ``velocity_source = 1`` replaces it by the
+   slip-blind encoder estimate R(θ̇_r + θ̇_l)/2 (the naive baseline). The loop uses v̂_x, the TVNN fused with the
+   accelerometer by a complementary filter that also estimates the accelerometer bias b̂_a (a steady-state Kalman
+   filter of v̇ = a_x − b_a, ḃ_a = 0 with v^NN as the measurement, gains k_1 = 2 g_v, k_2 = g_v², critically damped
+   at g_v = ``velocity_fusion_cutoff``): with v⁻ = v̂_{k−1} + T (a_x,k − b̂_{k−1}) and e = v^NN_k − v⁻,
+   v̂_k = v⁻ + T k_1 e and b̂_k = b̂_{k−1} − T k_2 e. Why (not in the paper): the TVNN is a static map whose DOB
+   inputs follow the applied torque within a few milliseconds, so its output moves with the torque far faster than
+   the 5.3 kg body can; fed raw into the WOB's pseudo-derivative (g_W = 31.4 rad/s) and the PD, that closes a torque
+   → DOB → TVNN → force-reference loop with gain above one near the force loop's ringing frequency (measured: a
+   70 Hz limit cycle with ±13 N forces once v_x > 0.2 m/s on firm sand, noise-free). The accelerometer carries the
+   fast part of v̇_x (the true body acceleration) and the TVNN the slow part; the bias state keeps a 0.02 m/s²
+   accelerometer bias from becoming a b_a/g_v velocity offset (4 % of 0.17 m/s at g_v = 3 rad/s without it).
+   acceleration) and the TVNN the slow part; g_v → ∞ recovers the raw TVNN;
 4. heading Kalman filter on gyro and lateral accelerometer (:mod:`jaxtrack.observers.heading`) → φ̂, φ̇̂;
 5. estimated crawler velocities v̂_i = v̂_x ± (W/2) φ̇̂ (eq. 10) and DFOBs (eq. 11, cutoff g_DF) on
    F_mt,i = τ_{i,k−1}/R with nominal mass J_mn/R²;
@@ -23,9 +34,14 @@ Evaluation order of one tick k (measurement y_k; every one-sample delay is named
 10. acceleration reference (eq. 34): ẍ^ref = ẍ^ref_p + ẍ^ref_v + ^vR_w ^vẍ_tr^dis (``wob_compensation`` switches the
     last term), converted to vehicle coordinates by T: v̇^ref = cos φ̂ ẍ^ref + sin φ̂ ÿ^ref, φ̈^ref;
 11. driving-force distribution: proposed (eqs. 16–22) or the baseline matrix D (eqs. 37–38), selected by
-    ``use_matrix_d`` (see :mod:`jaxtrack.controllers.distribution`);
+    ``use_matrix_d`` (see :mod:`jaxtrack.controllers.distribution`); then a traction budget (not in the paper):
+    the acceleration reference is scaled, direction kept, so that no crawler is asked for more than
+    ``traction_limit``, and the WOB is fed the scaled reference (back-calculation, so that the WOB does not
+    integrate a demand the ground cannot meet). Without it, on ground where μ m g/2 is below the motor's force
+    (20 N), the force PI's first overshoot spins a crawler (its equivalent mass J_m/R² is 1.2 g), the spinning
+    corrupts every velocity estimate, and the WOB winds up (measured on firm sand: mean |slip| 0.52);
 12. PI force control on the DFOB estimate (eqs. 35–36), F_mt^ref = K_fp e + K_fi ∫e, e = F^ref − F̂_dr, with
-    conditional-integration anti-windup; τ = sat(R F_mt^ref). The integral is discretised by backward Euler
+    conditional-integration anti-windup; F_mt^ref is limited to the traction budget as well; τ = sat(R F_mt^ref). The integral is discretised by backward Euler
     (I_k = I_{k−1} + T e_k, used at tick k): with the DFOB's one-sample input delay the loop
     C(z) z⁻¹ Q(z) then has its largest closed-loop pole at |z| = 0.91 for Table 3's K_fp = 0.2, K_fi = 500, whereas
     the forward-Euler integral I_{k−1} gives |z| = 1.13, an unstable force loop (``tests/test_position.py``).
@@ -53,13 +69,15 @@ class PositionParams(NamedTuple):
     Fields:
       position_p, position_d: (3,) K_pp [1/s²], K_pd [1/s] for (x, y, φ).
       force_p: K_fp [-]; force_i: K_fi [1/s].
-      dob_cutoff, dfob_cutoff, wob_cutoff: [rad/s]; velocity_filter_cutoff: [rad/s].
+      dob_cutoff, dfob_cutoff, wob_cutoff: [rad/s]; velocity_filter_cutoff: [rad/s]; velocity_fusion_cutoff: g_v
+      [rad/s] of the TVNN–accelerometer complementary filter (module docstring, step 3).
       vtvc_gain: K_vt [-]; velocity_p: K_vp [1/s]; vtvc_limit: [rad/s]; vtvc_speed_floor: ε [m/s].
       vtvc_enabled, wob_compensation, use_matrix_d: switches (0.0 or 1.0).
       velocity_source: 0.0 TVNN, 1.0 encoder average (naive).
       turning_rate_floor: [rad/s] regularisation of 1/φ̇ in the turning centre (eqs. 16–17).
       mass [kg], tread [m], sprocket_radius [m], motor_inertia [kg m²], yaw_inertia [kg m²]: nominal model.
-      torque_limit: [N m]; period: T [s].
+      torque_limit: [N m]; traction_limit: [N] the largest driving force per crawler the controller asks of the
+      ground (see step 11 of the module docstring); period: T [s].
       heading: :class:`~jaxtrack.observers.heading.HeadingParams`; network: :class:`~jaxtrack.observers.tvnn.TVNNParams`;
       trajectory: :class:`~jaxtrack.trajectories.TrajectoryParams`.
     """
@@ -72,6 +90,7 @@ class PositionParams(NamedTuple):
     dfob_cutoff: jax.Array
     wob_cutoff: jax.Array
     velocity_filter_cutoff: jax.Array
+    velocity_fusion_cutoff: jax.Array
     vtvc_gain: jax.Array
     velocity_p: jax.Array
     vtvc_limit: jax.Array
@@ -89,6 +108,7 @@ class PositionParams(NamedTuple):
     motor_inertia: jax.Array
     yaw_inertia: jax.Array
     torque_limit: jax.Array
+    traction_limit: jax.Array
     period: jax.Array
     heading: heading.HeadingParams
     network: tvnn.TVNNParams
@@ -105,19 +125,23 @@ class PositionState(NamedTuple):
     wob: first_order.LowPassState
     heading: heading.HeadingState
     position_response: jax.Array
+    velocity_estimate: jax.Array
+    accel_bias_estimate: jax.Array
     previous_torque: jax.Array
     previous_accel_ref: jax.Array
     force_integral: jax.Array
 
 
 class PositionInfo(NamedTuple):
-    """Recorded per tick: command (3,), response x^res (3,), v̂_x, naive v_x, DOB (2,), force reference and
+    """Recorded per tick: command (3,), response x^res (3,), v̂_x (fused), the TVNN's own v_x^NN, naive v_x, DOB (2,),
+    force reference and
     estimate (2,), weights (2,), translational and lateral disturbance, φ̇_vt^ref, acceleration reference
     (v̇, φ̈)."""
 
     command: jax.Array
     response: jax.Array
     velocity_estimate: jax.Array
+    network_velocity: jax.Array
     naive_velocity: jax.Array
     dob_estimate: jax.Array
     force_reference: jax.Array
@@ -134,6 +158,15 @@ def motor_velocity_step(previous_filtered, encoder_angle, previous_angle, cutoff
     raw_velocity = (encoder_angle - previous_angle) / period
     filter_gain = cutoff * period
     return (previous_filtered + filter_gain * raw_velocity) / (1.0 + filter_gain)
+
+
+def fuse_velocity(previous_velocity, previous_bias, source_velocity, accel_x, cutoff, period):
+    """(v̂_x [m/s], b̂_a [m/s²]) of the complementary filter of step 3 (module docstring): predict with the
+    accelerometer less its estimated bias, correct towards ``source_velocity`` with gains 2g and g² (g = ``cutoff``
+    [rad/s]). Steady state: v̂ = v_source and b̂_a = the accelerometer's constant offset."""
+    predicted = previous_velocity + period * (accel_x - previous_bias)
+    innovation = source_velocity - predicted
+    return predicted + period * 2.0 * cutoff * innovation, previous_bias - period * cutoff**2 * innovation
 
 
 def tvnn_features(motor_velocity, accel_x, dob_estimate):
@@ -174,8 +207,10 @@ class PositionController:
             dob=first_order.lowpass_init(zeros2),
             dfob=first_order.lowpass_init(zeros2),
             wob=first_order.lowpass_init(jnp.zeros(3, dtype)),
-            heading=heading.init(params.heading, pose[2]),
+            heading=heading.init(params.heading, pose[2], measurement.gyro_offset),
             position_response=pose[:2],
+            velocity_estimate=jnp.zeros((), dtype),
+            accel_bias_estimate=jnp.zeros((), dtype),
             previous_torque=zeros2,
             previous_accel_ref=jnp.zeros(3, dtype),
             force_integral=zeros2,
@@ -197,7 +232,11 @@ class PositionController:
         features = tvnn_features(motor_velocity, measurement.accel[0], dob_estimate)
         network_velocity = tvnn.apply(p.network, features)
         naive_velocity = 0.5 * p.sprocket_radius * (motor_velocity[0] + motor_velocity[1])
-        velocity_estimate = jnp.where(p.velocity_source > 0.5, naive_velocity, network_velocity)
+        source_velocity = jnp.where(p.velocity_source > 0.5, naive_velocity, network_velocity)
+        velocity_estimate, accel_bias_estimate = fuse_velocity(
+            state.velocity_estimate, state.accel_bias_estimate, source_velocity, measurement.accel[0],
+            p.velocity_fusion_cutoff, period,
+        )
         # 4. heading
         heading_state = heading.step(p.heading, state.heading, measurement.gyro, measurement.accel[1], velocity_estimate)
         phi, yaw_rate = heading_state.mean[0], heading_state.mean[1]
@@ -245,11 +284,16 @@ class PositionController:
         # Both distributions are evaluated (a few flops) so that the choice stays a numeric leaf: the variants
         # "itc" and "matrix_d" then run side by side in one vmapped batch.
         force_reference = jnp.where(p.use_matrix_d > 0.5, force_d, force_itc)
+        # Traction budget: scale the whole acceleration reference (its direction kept) so that no crawler is asked
+        # for more than traction_limit; the WOB is fed the scaled, realisable reference (back-calculation).
+        largest = jnp.max(jnp.abs(force_reference))
+        realisable = jnp.minimum(1.0, p.traction_limit / jnp.maximum(largest, 1e-9))
+        force_reference = realisable * force_reference
         # 12. PI force control (eqs. 35–36)
         force_error = force_reference - force_estimate
         candidate_integral = state.force_integral + period * force_error
         unsaturated = p.force_p * force_error + p.force_i * candidate_integral
-        force_limit = p.torque_limit / p.sprocket_radius
+        force_limit = jnp.minimum(p.torque_limit / p.sprocket_radius, p.traction_limit)
         motor_force = jnp.clip(unsaturated, -force_limit, force_limit)
         winding_up = (jnp.abs(unsaturated) > force_limit) & (jnp.sign(force_error) == jnp.sign(unsaturated))
         force_integral = jnp.where(winding_up, state.force_integral, candidate_integral)
@@ -258,10 +302,11 @@ class PositionController:
         )
         new_state = PositionState(
             measurement.encoder_angle, motor_velocity, dob_state, dfob_state, wob_state, heading_state,
-            position_response, torque, jnp.concatenate([world_accel_ref, yaw_accel_ref[None]]), force_integral,
+            position_response, velocity_estimate, accel_bias_estimate, torque, realisable * jnp.concatenate([world_accel_ref, yaw_accel_ref[None]]),
+            force_integral,
         )
         info = PositionInfo(
-            command_position, response, velocity_estimate, naive_velocity, dob_estimate, force_reference,
+            command_position, response, velocity_estimate, network_velocity, naive_velocity, dob_estimate, force_reference,
             force_estimate, weights, translational, lateral, virtual_rate, jnp.stack([forward_accel_ref, yaw_accel_ref]),
         )
         return new_state, torque, info
@@ -276,7 +321,12 @@ def default_params(trajectory: TrajectoryParams, network: tvnn.TVNNParams, dtype
     """Table 4 (or ``gains="table3"``) gains and cutoffs; VTVC on, WOB compensation on, proposed distribution.
 
     Values the paper does not give: motor-velocity filter 188.4 rad/s (the DOB cutoff), VTVC speed floor 0.02 m/s,
-    turning-rate floor 0.05 rad/s, torque limit 1 N m, nominal J_v = m (L² + W²)/12 with L = 0.25 m (the plant's).
+    turning-rate floor 0.3 rad/s, velocity fusion g_v = 20 rad/s, traction limit 13 N per crawler (μ m g / 2 at
+    μ = 0.5; the motor's 20 N would spin a crawler on any ground with μ < 0.77), torque limit 1 N m, and a nominal
+    (virtual) J_v = 2 kg m². The physical m (L² + W²)/12 = 0.053 kg m² makes the VTVC's P rate loop (K_vp = 1 1/s)
+    ask J_v K_vp Δφ̇ of yaw moment against a skid-steering resistance μ_t m g L/4 ≈ 1.6 N m: it would need a rate
+    error of 30 rad/s. The paper's eq. (7) has no turning resistance, so its J_v may be read as a design value;
+    2 kg m² leaves a steady rate error of about 0.8 rad/s, which the VTVC's lateral-disturbance feedback absorbs.
     """
     mass, tread = 5.3, 0.24
     values = dict(
@@ -287,6 +337,7 @@ def default_params(trajectory: TrajectoryParams, network: tvnn.TVNNParams, dtype
         dfob_cutoff=188.4,
         wob_cutoff=31.4,
         velocity_filter_cutoff=188.4,
+        velocity_fusion_cutoff=20.0,
         vtvc_gain=0.1,
         velocity_p=1.0,
         vtvc_limit=10.0,
@@ -297,13 +348,14 @@ def default_params(trajectory: TrajectoryParams, network: tvnn.TVNNParams, dtype
         velocity_source=0.0,
         dob_compensation=0.0,
         wob_yaw_compensation=0.0,
-        turning_rate_floor=0.05,
+        turning_rate_floor=0.3,
         mass=mass,
         tread=tread,
         sprocket_radius=0.05,
         motor_inertia=3.1e-6,
-        yaw_inertia=mass * (0.25**2 + tread**2) / 12.0,
+        yaw_inertia=2.0,
         torque_limit=1.0,
+        traction_limit=13.0,
         period=0.003,
     )
     heading_params = overrides.pop("heading", None)

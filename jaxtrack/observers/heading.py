@@ -40,20 +40,23 @@ class HeadingState(NamedTuple):
     covariance: jax.Array
 
 
-def default_params(period=0.003, gyro_noise_std=0.005, accel_noise_std=0.2, dtype=jnp.float32) -> HeadingParams:
+def default_params(period=0.003, gyro_noise_std=0.005, accel_noise_std=0.2, calibration_samples=500.0,
+                   dtype=jnp.float32) -> HeadingParams:
     """Gyro noise matched to :func:`jaxtrack.sensors.default_params`; the accelerometer row's noise 0.2 m/s² is ten
     times the sensor's, because its model a_y = v̂_x ω is only as good as v̂_x (a slip-blind v̂_x during a pivot turn
     otherwise talks the filter out of the turn); yaw-rate walk 100 rad²/s³ (≈ the angular accelerations the
-    controllers command), bias walk 1e-8 rad²/s³."""
-    values = (100.0, 1e-8, gyro_noise_std**2, accel_noise_std**2, 0.01**2, period)
+    controllers command), bias walk 1e-8 rad²/s³; initial bias variance σ_g²/N of the start-up calibration over
+    ``calibration_samples`` gyro samples (:mod:`jaxtrack.sensors`)."""
+    values = (100.0, 1e-8, gyro_noise_std**2, accel_noise_std**2, gyro_noise_std**2 / calibration_samples, period)
     return HeadingParams(*(jnp.asarray(v, dtype) for v in values))
 
 
-def init(params: HeadingParams, heading) -> HeadingState:
-    """Known initial heading, unknown yaw rate (vehicle at rest: small variance) and bias."""
+def init(params: HeadingParams, heading, gyro_offset=0.0) -> HeadingState:
+    """Known initial heading, yaw rate ≈ 0 (vehicle at rest: small variance), bias from the start-up calibration
+    ``gyro_offset`` [rad/s] with variance ``params.initial_bias_var``."""
     heading = jnp.asarray(heading)
     dtype = heading.dtype
-    mean = jnp.stack([heading, jnp.zeros((), dtype), jnp.zeros((), dtype)])
+    mean = jnp.stack([heading, jnp.zeros((), dtype), jnp.asarray(gyro_offset, dtype)])
     covariance = jnp.diag(jnp.stack([jnp.asarray(1e-8, dtype), jnp.asarray(1e-4, dtype), params.initial_bias_var.astype(dtype)]))
     return HeadingState(mean, covariance)
 
