@@ -154,7 +154,7 @@ KIND_SCHEMAS["position"] = {
         "turning_rate_floor": _f(0.3, "rad/s", 1e-6, 10.0, "regularisation of 1/phi_dot in eqs. 16-17"),
         "velocity_fusion_cutoff": _f(20.0, "rad/s", 1e-3, 1e5, "g_v of the TVNN-accelerometer complementary filter "
                                      "(not in the paper; large = raw TVNN)"),
-        "traction_limit": _f(13.0, "N", 1e-3, 1e5, "largest driving force per crawler asked of the ground "
+        "traction_limit": _f(10.0, "N", 1e-3, 1e5, "largest driving force per crawler asked of the ground "
                              "(not in the paper; large = torque limit only)"),
         "wob_compensation": _bool(True, "feed back the WOB's translational disturbance (eq. 34)"),
         "wob_yaw_compensation": _bool(False, "also compensate the WOB's yaw disturbance (not in the paper)"),
@@ -162,8 +162,9 @@ KIND_SCHEMAS["position"] = {
         "distribution": _choice("itc", ("itc", "matrix_d"), "driving-force distribution"),
         "observer_method": _choice("tustin", ("tustin", "backward_euler", "zoh"), "discretisation of DOB/DFOB/WOB"),
         "velocity_source": _choice("tvnn", ("tvnn", "encoder"), "translational velocity estimate"),
-        "tvnn_checkpoint": Field("str", "tvnn", help="TVNN checkpoint directory (relative to the config file's folder "
-                                 "or absolute; 'tvnn' is the shipped network)"),
+        "tvnn_checkpoint": Field("str", "auto", help="TVNN checkpoint directory (relative to the config file's folder "
+                                 "or absolute; 'auto': the shipped network of the terrain.surface preset's ground "
+                                 "class; 'tvnn': the network fitted over all presets)"),
         "torque_limit": _f(1.0, "N m", 1e-6, 1e5, "sprocket torque saturation"),
         "yaw_inertia": _f(2.0, "kg m^2", 1e-9, 1e6, "nominal (virtual) J_v of the distribution, eq. 20; the paper "
                           "gives none (the physical value is 0.053)"),

@@ -105,6 +105,31 @@ def build_variant(resolved: dict, config_dir: Path | None = None) -> Built:
     return Built(loop, engine.LoopParams(plant_params, sensor_params, controller_params), initial_state, _num_steps(exp))
 
 
+# The shipped TVNN of each surface preset's ground class (``controller.tvnn_checkpoint = "auto"``): the network's
+# inputs carry the driving force but not the ground's K/μ, so it is valid on the ground it was trained on
+# (experiments/tvnn_*.toml say how each was made).
+TVNN_BY_SURFACE = {
+    "concrete": "tvnn_concrete",
+    "carpet": "tvnn_firm_ground",
+    "firm_sand": "tvnn_firm_ground",
+    "loose_sand": "tvnn_loose_ground",
+}
+SHIPPED_EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
+
+
+def tvnn_checkpoint_path(name: str, surface: str, config_dir: Path) -> Path:
+    """The TVNN checkpoint directory of ``controller.tvnn_checkpoint``: an absolute path, a path relative to the
+    config file's folder, or ``"auto"``: the shipped network for the ``terrain.surface`` preset
+    (:data:`TVNN_BY_SURFACE`; it follows the preset name only, not ``terrain.friction`` or other overrides), looked
+    up beside the config first, then among the repository's bundled experiments."""
+    if name == "auto":
+        shipped = TVNN_BY_SURFACE[surface]
+        local = config_dir / shipped
+        return local if local.exists() else SHIPPED_EXPERIMENTS / shipped
+    checkpoint = Path(name)
+    return checkpoint if checkpoint.is_absolute() else config_dir / checkpoint
+
+
 def _build_position(resolved: dict, config_dir: Path) -> Built:
     """The position-control system of paper 1 (:mod:`jaxtrack.controllers.position`) on the tracked vehicle."""
     from jaxtrack.controllers import position
@@ -121,10 +146,7 @@ def _build_position(resolved: dict, config_dir: Path) -> Built:
     else:
         init = resolved["initial"]
         pose = (init["x"], init["y"], init["phi"])
-    checkpoint = Path(ctrl["tvnn_checkpoint"])
-    if not checkpoint.is_absolute():
-        checkpoint = config_dir / checkpoint
-    network = tvnn.load(checkpoint, dtype)
+    network = tvnn.load(tvnn_checkpoint_path(ctrl["tvnn_checkpoint"], resolved["terrain"]["surface"], config_dir), dtype)
     vehicle = resolved["vehicle"]
     yaw_inertia = ctrl["yaw_inertia"] if ctrl["yaw_inertia"] is not None else float(plant_params.yaw_inertia)
     sensors_cfg = resolved["sensors"]

@@ -1,10 +1,12 @@
-"""The position-control experiments of paper 1 through ``jaxtrack run``: bad input, and the turning claim."""
+"""The position-control experiments of paper 1 through ``jaxtrack run``: bad input, the paper's claims (turning, VTVC,
+Tables 6–7, TVNN accuracy) on the default surface and others, and the traction budget."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from jaxtrack import cli
@@ -60,11 +62,12 @@ def _run_metrics(tmp_path, capsys, config, *overrides):
     return json.loads((tmp_path / "metrics.json").read_text())["runs"]
 
 
-@pytest.mark.parametrize("surface", ["firm_sand", "carpet"])
+@pytest.mark.parametrize("surface", ["loose_sand", "carpet", "firm_sand"])
 def test_circle_meets_tables_6_and_7_with_slip(tmp_path, capsys, surface):
     """Table 6–7 circle (20 s, Table 4 gains): mean positioning error ≤ 0.028 m and mean self-position error
     ≤ 0.017 m while the crawlers slip (mean |λ| ≥ 0.05); the TVNN's own v_x has an RMS error below 10 % of the mean
-    speed and beats the slip-blind encoder estimate. On the default surface and on carpet."""
+    speed and beats the slip-blind encoder estimate. On the default surface (loose_sand) and two others, each with
+    its ground class's shipped TVNN (``tvnn_checkpoint = "auto"``)."""
     run = _run_metrics(tmp_path, capsys, "circle.toml", f"terrain.surface={surface}")["proposed"]
     assert not run["diverged"]
     assert run["slip_ratio_mean_abs"] >= 0.05
@@ -74,20 +77,57 @@ def test_circle_meets_tables_6_and_7_with_slip(tmp_path, capsys, surface):
     assert run["tvnn_velocity_rmse"] < run["naive_velocity_rmse"]
 
 
-@pytest.mark.parametrize("surface", ["firm_sand", "carpet"])
-def test_quadratic_meets_tables_6_and_7(tmp_path, capsys, surface):
-    """Table 6–7 quadratic curve: mean positioning error ≤ 0.023 m, mean self-position error ≤ 0.017 m. (Its mean
-    slip on these surfaces is 0.02–0.03, below the issue's 0.05: see the issue note.)"""
+@pytest.mark.parametrize("surface, slips", [("loose_sand", True), ("carpet", False)])
+def test_quadratic_meets_tables_6_and_7(tmp_path, capsys, surface, slips):
+    """Table 6–7 quadratic curve: mean positioning error ≤ 0.023 m, mean self-position error ≤ 0.017 m, on the
+    default loose_sand with mean slip ≥ 0.05; on carpet too, where the mostly straight curve slips only ≈ 0.03."""
     run = _run_metrics(tmp_path, capsys, "quadratic.toml", f"terrain.surface={surface}")["proposed"]
     assert not run["diverged"]
+    if slips:
+        assert run["slip_ratio_mean_abs"] >= 0.05
     assert run["positioning_error"]["mean"] <= 0.023
     assert run["self_position_error"]["mean"] <= 0.017
     assert run["tvnn_velocity_rmse"] < 0.1 * run["mean_speed"]
 
 
-@pytest.mark.parametrize("surface", ["firm_sand", "carpet"])
+@pytest.mark.parametrize("surface", ["loose_sand", "carpet"])
 def test_vtvc_lowers_the_lateral_error_of_the_linear_run(tmp_path, capsys, surface):
     """Figs. 10–11: started away from the command, VTVC lowers the maximum lateral error by at least 30 %."""
     runs = _run_metrics(tmp_path, capsys, "linear_vtvc.toml", f"terrain.surface={surface}")
     assert not runs["vtvc"]["diverged"] and not runs["no_vtvc"]["diverged"]
     assert runs["vtvc"]["lateral_error_max"] <= 0.7 * runs["no_vtvc"]["lateral_error_max"]
+
+
+def test_traction_budget_scales_the_force_reference_keeping_its_direction():
+    """Step 11 of the position controller: a demand above ``traction_limit`` is scaled as a whole (the ratio of the
+    two crawler forces kept), no crawler reference exceeds the limit, and the WOB receives the scaled reference."""
+    import jax.numpy as jnp
+
+    from jaxtrack import sensors, trajectories
+    from jaxtrack.controllers import position
+    from jaxtrack.observers import tvnn
+
+    network = tvnn.load(ROOT / "experiments" / "tvnn_firm_ground", jnp.float64)
+    trajectory = trajectories.preset("circle", jnp.float64)
+    controller = position.PositionController(initial_pose=(0.5, -0.4, 0.0))  # 0.5 m off the command: a big demand
+    measurement = sensors.Measurement(
+        encoder_angle=jnp.zeros(2), gyro=jnp.asarray(0.0), accel=jnp.zeros(2), camera_position=jnp.zeros(2),
+        camera_fresh=jnp.asarray(0.0), gyro_offset=jnp.asarray(0.0),
+    )
+
+    def first_tick(limit):
+        params = position.default_params(trajectory, network, jnp.float64, traction_limit=limit)
+        state = controller.init(params, measurement)
+        new_state, _, info = controller.step(params, state, measurement, jnp.asarray(0.0))
+        return new_state, info
+
+    free_state, free = first_tick(1e6)
+    limited_state, limited = first_tick(10.0)
+    free_force, limited_force = np.asarray(free.force_reference), np.asarray(limited.force_reference)
+    scale = 10.0 / np.max(np.abs(free_force))
+    assert scale < 0.5  # the demand really exceeds the budget
+    np.testing.assert_allclose(limited_force, scale * free_force, rtol=1e-12)
+    assert np.max(np.abs(limited_force)) == pytest.approx(10.0, rel=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(limited_state.previous_accel_ref), scale * np.asarray(free_state.previous_accel_ref), rtol=1e-12
+    )

@@ -321,8 +321,9 @@ def default_params(trajectory: TrajectoryParams, network: tvnn.TVNNParams, dtype
     """Table 4 (or ``gains="table3"``) gains and cutoffs; VTVC on, WOB compensation on, proposed distribution.
 
     Values the paper does not give: motor-velocity filter 188.4 rad/s (the DOB cutoff), VTVC speed floor 0.02 m/s,
-    turning-rate floor 0.3 rad/s, velocity fusion g_v = 20 rad/s, traction limit 13 N per crawler (μ m g / 2 at
-    μ = 0.5; the motor's 20 N would spin a crawler on any ground with μ < 0.77), torque limit 1 N m, and a nominal
+    turning-rate floor 0.3 rad/s, velocity fusion g_v = 20 rad/s, traction limit 10 N per crawler (77 % of
+    μ m g / 2 on loose sand, μ = 0.5; the motor's 20 N would spin a crawler on any ground with μ < 0.77, and a
+    budget at the full 13 N of loose sand still spins one in the quadratic's tight first turn), torque limit 1 N m, and a nominal
     (virtual) J_v = 2 kg m². The physical m (L² + W²)/12 = 0.053 kg m² makes the VTVC's P rate loop (K_vp = 1 1/s)
     ask J_v K_vp Δφ̇ of yaw moment against a skid-steering resistance μ_t m g L/4 ≈ 1.6 N m: it would need a rate
     error of 30 rad/s. The paper's eq. (7) has no turning resistance, so its J_v may be read as a design value;
@@ -355,7 +356,7 @@ def default_params(trajectory: TrajectoryParams, network: tvnn.TVNNParams, dtype
         motor_inertia=3.1e-6,
         yaw_inertia=2.0,
         torque_limit=1.0,
-        traction_limit=13.0,
+        traction_limit=10.0,
         period=0.003,
     )
     heading_params = overrides.pop("heading", None)
