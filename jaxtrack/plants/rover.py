@@ -1,0 +1,763 @@
+"""Three-wheeled rover with a pseudo-driven rear wheel on deformable soil (paper 2, Section II and III-A).
+
+Geometry (paper 2, Figs. 2–3 and Section IV-A)
+----------------------------------------------
+Two front driving wheels (index 0 = left, the paper's wheel 1; index 1 = right, wheel 2) on one axle, and a rear
+pseudo-driven wheel (PDW, index 2, wheel 3) with a drive motor and a steering motor on a single support arm:
+
+* r = 0.14 m, ``wheel_radius``: the radius of every wheel.
+* d = 0.25 m, ``half_track``: the paper's d₁, the distance from the geometric centre (the midpoint of the front
+  axle, the reference point of eq. 2) to each front wheel centre, so the front track is 2d.
+* L = 0.446 m, ``wheelbase``: from the front axle to the PDW wheel centre (eq. 3).
+* l₁ = 0.03116 m, ``caster_offset``: from the steering axis to the PDW wheel centre (the wheel trails the axis).
+* l₂ = 0.36461 m, ``steer_axis_offset``: from the centre of mass C to the steering axis (Fig. 3, eq. 4).
+
+So, along the body x axis, the PDW wheel centre lies l₂ + l₁ cos δ behind C (the lever of eq. 4) and, at δ = 0,
+L behind the front axle: C is a = L − l₁ − l₂ = 50.2 mm behind the front axle and the PDW carries
+a/L = 11.3 % of the weight on flat ground. The paper does not state this split; it follows from its four lengths.
+
+Frames and signs
+----------------
+Slope-plane frame (X, Y): the ground plane, inclined by ``slope`` α about the Y axis, rising along +X (α > 0:
+heading ψ = 0 drives straight uphill; α < 0: downhill). Body frame: origin at C, x forward, y left, yaw ψ and
+yaw rate counter-clockwise, steering angle δ of the PDW counter-clockwise (wheel heading rotated towards +y).
+Wheel frame: x along the wheel heading, y to its left. Wheel forces follow :mod:`jaxtrack.terramechanics`:
+F_DP along the wheel x (positive pushes the body forward), F_L along the wheel y (opposes the lateral sliding).
+The paper measures φ and F_L clockwise/to the right (its "clockwise rule"); with φ = −δ and F_L,paper = −F_L the
+paper's eqs. (3)–(4) read as in :func:`internal_force_torque` and :mod:`jaxtrack.controllers.pdw`.
+
+Dynamics (continuous, :func:`state_derivative`)
+-----------------------------------------------
+Body velocities (u, v, ω_z) in the body frame, g = (g_x, g_y) = −g sin α (cos ψ, −sin ψ) the in-plane gravity::
+
+    m (u̇ − v ω_z) = Σ_i F_x,i + m g_x,   m (v̇ + u ω_z) = Σ_i F_y,i + m g_y,   I_z ω̇_z = Σ_i (x_i F_y,i − y_i F_x,i)
+    F_x,i = F_DP,i cos δ_i − F_L,i sin δ_i,  F_y,i = F_DP,i sin δ_i + F_L,i cos δ_i   (δ_0 = δ_1 = 0, δ_2 = δ)
+    I_w ω̇_i = τ_i − T_i                  wheel spin: motor torque against the soil's resistance torque
+    τ_i = sat(K_p (ω_c,i − ω_i) + K_i ξ_i, ± τ_max),  ξ̇_i = ω_c,i − ω_i   velocity-mode motor (PI speed loop)
+    δ̇ = sat((sat(δ_c, ± δ_max) + δ_offset − δ) / τ_δ, ± δ̇_max)   position-mode steering motor (rate-limited lag)
+
+ξ holds while the torque is saturated and the error would drive it further (conditional integration). The wheel
+masses are part of m; their spin inertia I_w is the wheel plus the gear train reflected to the wheel. The steering
+servo is stiff: the aligning moment of the soil about the steering axis is not fed back to δ.
+
+Wheel–soil contact (:func:`wheel_contact`). Each wheel centre moves with V = (u − ω_z y_i, v + ω_z x_i) in the body
+frame, plus for the PDW the swing of the trailing wheel about the steering axis, −l₁ δ̇ along the wheel's y.
+In the wheel frame (V_x, V_y)::
+
+    σ = sign(r ω + V_x)                              travel direction (the Wong–Reece model is for forward travel)
+    s = clip(σ (r ω − V_x) / max(|r ω|, |V_x|, ε), −0.9, 1)   slip (Wong's driving and skidding forms joined)
+    β = arctan(V_y / √(V_x² + ε²))                   slip angle (opposes sliding for either travel direction)
+    (F_DP, T) = σ g_rest · wheel_forces(W_i, s, β)[drawbar pull, torque],  F_L = wheel_forces(...)[lateral force]
+    g_rest = tanh((V_x² + (r ω)²) / v_s²)
+
+The steady-state Wong–Reece model gives a compaction resistance F_DP(s = 0) < 0 even at standstill; g_rest fades
+the longitudinal force and torque out below the speed scale v_s (``rest_velocity_scale``) so that a wheel at rest is
+not pushed (quadratically, so that the step's linearisation at rest sees no force slope either), and the mirror σ
+makes reversing wheels see the model of forward travel. ε (``slip_velocity_floor``) keeps s and β finite at rest.
+A wheel spinning against its travel (r ω ≈ −V_x ≠ 0) flips σ with s clipped at 1: F_DP changes sign there (a
+discontinuity of the mirrored model, outside the forward driving this plant is for).
+
+Loads (:func:`wheel_loads`): static balance on the slope with the centre of mass at height h (``cg_height``)
+above the ground plane, contacts under the wheel centres (front (a, ±d), PDW (−l₂ − l₁ cos δ, −l₁ sin δ)):
+Σ N_i = m g cos α, Σ x_i N_i = h m g_x, Σ y_i N_i = h m g_y, so uphill the load moves to the PDW (38.7 N flat,
+64.8 N at 10° up) and downhill off it: with C only a = 50 mm behind the front axle, heading downhill lifts the PDW
+off beyond atan(a/h) ≈ 14° (:func:`validate_params` rejects such slopes). Dynamic load transfer (h m u̇) is
+neglected: at 55 mm/s accelerations are ≪ g sin α. The tractive forces act in the ground plane, so they add no
+moment about the ground-level axes of this balance.
+
+Integrator (:func:`step`)
+-------------------------
+The wheel spin is stiff: the soil's torque–speed slope c = ∂T/∂ω ≈ 58 N m s (front wheel on HIT-LSS1 at
+51 mm/s: ∂T/∂s ≈ 25 N m times ∂s/∂ω = (1 − s)²r/V; 14 N m s at the PDW) and the speed loop's K_p = 50 N m s
+meet I_w = 0.05 kg m², a time constant I_w/(K_p + c) ≈ 0.5 ms; the body mode m/Σ ∂F_DP/∂V (≈ 3100 N s/m per front
+wheel) is ≈ 5 ms. One step of length h is
+
+1. steering: exact solution of the first-order lag over h, its change limited to ± δ̇_max h (δ⁺), average rate
+   δ̇ = (δ⁺ − δ)/h, geometry at δ_mid = (δ + δ⁺)/2; loads from the static balance at (ψ, δ_mid), held over the step;
+2. fast states z = (u, v, ω_z, ω_0..2, ξ_0..2): linearly implicit (Rosenbrock–)Euler
+   z⁺ = z + h (I − h ∂f/∂z)⁻¹ f(z), exact Jacobian by forward mode through the wheel model (whose entry-angle
+   solve is differentiated implicitly); L-stable for the stiff linearised modes;
+3. pose with the new velocities at the mid-step heading, wheel angles with the new wheel speeds.
+
+The wheel forces reported for the step are the linearisation at the end of the step, F(z) + ∂F/∂z (z⁺ − z): the
+forces the implicit step actually applied. The scheme is first order (``tests/test_rover.py`` compares it with
+SciPy's Radau on :func:`state_derivative`).
+
+Values the paper does not give (chosen here, :func:`default_params`)
+---------------------------------------------------------------------
+* mass m = 35 kg: the front wheels carry ≈ 150 N each and the PDW ≈ 39 N on flat ground, inside the 30–150 N
+  wheel loads of the HIT single-wheel tests (Ding et al., J. Terramech. 48 (2011) 27–45); our estimate for a test
+  rover of this size with four FAULHABER 3257 gear motors and three 6-axis sensors is 30–40 kg (not published).
+* wheel width b = 0.165 m: the wider HIT test wheel (Ding et al. 2011: b = 110/165 mm at r = 135/157 mm).
+* yaw inertia I_z = m (L² + (2d)²)/12 = 1.31 kg m², a uniform plate over the wheel footprint.
+* centre-of-mass height h = 0.20 m: axle height r = 0.14 m plus a chassis box above it.
+* wheel spin inertia I_w = 0.05 kg m²: a 1.5 kg drum, m r² ≈ 0.03, plus the gear train reflected to the wheel.
+* speed loop K_p = 50 N m s/rad, K_i = 2500 N m/rad, τ_max = 30 N m: closed-loop poles at no load −K_i/K_p =
+  −50 rad/s (20 ms) and −K_p/I_w = −1000 rad/s; on soil the slow pole moves to ≈ −K_i/(K_p + c) ≈ −24 rad/s
+  (42 ms). τ_max exceeds the full-slip soil torque (≈ 11 N m at 150 N), so traction, not the motor, limits.
+* steering servo τ_δ = 0.05 s, rate limit 0.5 rad/s (a 3257 motor at ≈ 5000 rpm through a ≈ 1000:1 steering
+  gear), |δ_c| ≤ 1.4 rad; ``steer_offset`` (0 by default) is a mounting/encoder zero error of the steering, a
+  realistic asymmetry that makes IKC produce a lateral force on a straight path (the symmetric model has none).
+* ε = 5e-3 m/s, v_s = 2e-3 m/s (≪ the 55 mm/s of the experiments; β is 0.4 % low at 55 mm/s); g = 9.81 m/s².
+  Below ε the lateral force is viscous-like (F_L ∝ V_y/ε), which keeps a wheel swung sideways at standstill from
+  kicking the body through the saturated, rate-independent lateral law.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxtrack import terramechanics as tm
+from jaxtrack.errors import ParameterError, check_ranges, fill_defaults
+
+NUM_WHEELS = 3
+FAST_STATES = 9  # (u, v, ω_z, ω_0..2, ξ_0..2): the linearly implicit block of the stepper
+
+
+class RoverParams(NamedTuple):
+    """Physical parameters of one rover (SI). Any leaf may carry a batch axis under ``vmap``.
+
+    Fields (defaults and sources in :func:`default_params` and the module docstring):
+      soil: :class:`jaxtrack.terramechanics.SoilParams`, the soil under all three wheels.
+      wheel_radius: r [m] (paper: 0.14). wheel_width: b [m] (not in the paper: 0.165).
+      half_track: d [m], the paper's d₁ (0.25). wheelbase: L [m], front axle to PDW centre (0.446).
+      caster_offset: l₁ [m], steering axis to PDW centre (0.03116).
+      steer_axis_offset: l₂ [m], centre of mass to steering axis (0.36461).
+      mass: m [kg]. yaw_inertia: I_z [kg m²] about C. cg_height: h [m] above the ground plane.
+      wheel_inertia: I_w [kg m²], spin inertia of each wheel with its gear train.
+      motor_kp: K_p [N m s/rad]; motor_ki: K_i [N m/rad]; motor_torque_limit: τ_max [N m] (speed loops).
+      steer_time_constant: τ_δ [s]; steer_rate_limit: δ̇_max [rad/s]; steer_limit: δ_max [rad], |δ_c| ≤ δ_max;
+      steer_offset: [rad], zero error of the steering (the servo holds δ = δ_c + offset).
+      slope: α [rad], ground inclination, rising along +X.
+      gravity: g [m/s²].
+      slip_velocity_floor: ε [m/s]; rest_velocity_scale: v_s [m/s] (module docstring).
+    """
+
+    soil: tm.SoilParams
+    wheel_radius: jax.Array
+    wheel_width: jax.Array
+    half_track: jax.Array
+    wheelbase: jax.Array
+    caster_offset: jax.Array
+    steer_axis_offset: jax.Array
+    mass: jax.Array
+    yaw_inertia: jax.Array
+    cg_height: jax.Array
+    wheel_inertia: jax.Array
+    motor_kp: jax.Array
+    motor_ki: jax.Array
+    motor_torque_limit: jax.Array
+    steer_time_constant: jax.Array
+    steer_rate_limit: jax.Array
+    steer_limit: jax.Array
+    steer_offset: jax.Array
+    slope: jax.Array
+    gravity: jax.Array
+    slip_velocity_floor: jax.Array
+    rest_velocity_scale: jax.Array
+
+
+class RoverState(NamedTuple):
+    """State of one rover.
+
+    Fields:
+      pose: (3,) [m, m, rad] (X, Y, ψ) in the slope-plane frame.
+      body_velocity: (3,) [m/s, m/s, rad/s] (u, v, ω_z) in the body frame (v to the left).
+      wheel_speed: (3,) [rad/s] (ω_0, ω_1, ω_2): front left, front right, PDW.
+      wheel_angle: (3,) [rad] wheel rotation angles (encoders).
+      steer_angle: () [rad] PDW steering angle δ (counter-clockwise).
+      motor_integral: (3,) [rad] ξ_i, the integrated speed errors of the PI speed loops.
+    """
+
+    pose: jax.Array
+    body_velocity: jax.Array
+    wheel_speed: jax.Array
+    wheel_angle: jax.Array
+    steer_angle: jax.Array
+    motor_integral: jax.Array
+
+
+class RoverControl(NamedTuple):
+    """Commands to the motors, held over a control period.
+
+    Fields:
+      wheel_speed: (3,) [rad/s] speed commands ω_c of the front left, front right and PDW drive motors.
+      steer_angle: () [rad] position command δ_c of the PDW steering motor.
+    """
+
+    wheel_speed: jax.Array
+    steer_angle: jax.Array
+
+
+class RoverOutput(NamedTuple):
+    """Per-step quantities for the sensors and metrics (wheel order: front left, front right, PDW).
+
+    Fields:
+      drawbar_pull: (3,) [N] F_DP,i along each wheel's heading.
+      lateral_force: (3,) [N] F_L,i along each wheel's left (soil force; opposes lateral sliding).
+      soil_torque: (3,) [N m] soil resistance torque T_i about each axle.
+      motor_torque: (3,) [N m] τ_i after saturation.
+      slip: (3,) [-] s_i; slip_angle: (3,) [rad] β_i; sinkage: (3,) [m]; load: (3,) [N] W_i.
+      internal_force: () [N] f_in of eq. (4) at the PDW; internal_torque: () [N m] T_in of eq. (4).
+      specific_force: (2,) [m/s²] (u̇ − v ω_z, v̇ + u ω_z), body-frame acceleration of C.
+    """
+
+    drawbar_pull: jax.Array
+    lateral_force: jax.Array
+    soil_torque: jax.Array
+    motor_torque: jax.Array
+    slip: jax.Array
+    slip_angle: jax.Array
+    sinkage: jax.Array
+    load: jax.Array
+    internal_force: jax.Array
+    internal_torque: jax.Array
+    specific_force: jax.Array
+
+
+# Ranges checked by validate_params (SI; concrete values, outside jit).
+PARAM_RANGES: dict[str, tuple[float, float]] = {
+    "wheel_radius": (1e-3, 2.0),
+    "wheel_width": (1e-3, 2.0),
+    "half_track": (1e-3, 10.0),
+    "wheelbase": (1e-3, 20.0),
+    "caster_offset": (0.0, 5.0),
+    "steer_axis_offset": (0.0, 20.0),
+    "mass": (1e-2, 1e5),
+    "yaw_inertia": (1e-6, 1e6),
+    "cg_height": (0.0, 10.0),
+    "wheel_inertia": (1e-6, 1e3),
+    "motor_kp": (0.0, 1e6),
+    "motor_ki": (0.0, 1e8),
+    "motor_torque_limit": (1e-6, 1e5),
+    "steer_time_constant": (1e-4, 10.0),
+    "steer_rate_limit": (1e-4, 100.0),
+    "steer_limit": (0.0, 0.5 * math.pi),
+    "steer_offset": (-0.5, 0.5),
+    "slope": (-math.radians(35.0), math.radians(35.0)),
+    "gravity": (0.0, 100.0),
+    "slip_velocity_floor": (1e-7, 1.0),
+    "rest_velocity_scale": (1e-7, 1.0),
+}
+
+
+def default_params(soil="hit_lss1", slope_deg: float = 0.0, dtype=jnp.float32, **overrides) -> RoverParams:
+    """The paper's geometry plus the documented choices (module docstring), on a soil and a slope.
+
+    Args:
+      soil: a preset name of :data:`jaxtrack.terramechanics.SOILS` or a :class:`SoilParams`.
+      slope_deg: ground inclination [deg] (positive: heading ψ = 0 is uphill).
+      dtype: float dtype of every leaf.
+      overrides: any scalar :class:`RoverParams` field (SI units; ``slope`` in rad wins over ``slope_deg``).
+
+    Returns:
+      validated :class:`RoverParams`.
+    """
+    if isinstance(soil, str):
+        soil_params = tm.soil(soil, dtype)
+    elif isinstance(soil, tm.SoilParams):
+        soil_params = tm.SoilParams(*(jnp.asarray(leaf, dtype) for leaf in soil))
+    else:
+        raise ParameterError(f"rover.soil: expected a preset name or SoilParams, got {type(soil).__name__}")
+    mass, wheelbase, half_track = 35.0, 0.446, 0.25
+    values = dict(
+        wheel_radius=0.14,
+        wheel_width=0.165,
+        half_track=half_track,
+        wheelbase=wheelbase,
+        caster_offset=0.03116,
+        steer_axis_offset=0.36461,
+        mass=mass,
+        yaw_inertia=mass * (wheelbase**2 + (2.0 * half_track) ** 2) / 12.0,
+        cg_height=0.20,
+        wheel_inertia=0.05,
+        motor_kp=50.0,
+        motor_ki=2500.0,
+        motor_torque_limit=30.0,
+        steer_time_constant=0.05,
+        steer_rate_limit=0.5,
+        steer_limit=1.4,
+        steer_offset=0.0,
+        slope=math.radians(float(slope_deg)),
+        gravity=9.81,
+        slip_velocity_floor=5e-3,
+        rest_velocity_scale=2e-3,
+    )
+    values = fill_defaults(values, overrides, "rover")
+    params = RoverParams(soil=soil_params, **{k: jnp.asarray(v, dtype) for k, v in values.items()})
+    return validate_params(params)
+
+
+def validate_params(params: RoverParams, prefix: str = "rover") -> RoverParams:
+    """Finiteness and :data:`PARAM_RANGES`, the soil's ranges, a positive front-axle position a = L − l₁ − l₂, and
+    that every static wheel load is positive and carried by the soil at every heading and steering angle; raises a
+    one-line :class:`ParameterError` naming the field. Concrete values (outside ``jit``); batches elementwise."""
+    if not isinstance(params, RoverParams):
+        raise ParameterError(f"{prefix}: expected RoverParams, got {type(params).__name__}")
+    check_ranges(params, PARAM_RANGES, prefix)
+    tm.validate_soil(params.soil, f"{prefix}.soil")
+    p = {name: np.asarray(getattr(params, name), np.float64) for name in PARAM_RANGES}
+    ahead = p["wheelbase"] - p["caster_offset"] - p["steer_axis_offset"]
+    if np.any(ahead <= 0):
+        raise ParameterError(
+            f"{prefix}.wheelbase: must exceed caster_offset + steer_axis_offset (the centre of mass must lie behind "
+            f"the front axle), got a = L - l1 - l2 = {float(np.min(ahead)):g} m"
+        )
+    # Static loads at the worst cases: heading up/down/across the slope, steering at 0 and the limits.
+    loads = []
+    for heading in (0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi):
+        for steer in (-1.0, 0.0, 1.0):
+            loads.append(_static_loads_np(p, heading, steer * (p["steer_limit"] + np.abs(p["steer_offset"]))))
+    loads = np.stack(loads)
+    if np.any(loads <= 0):
+        raise ParameterError(
+            f"{prefix}.slope: a wheel lifts off (static load {float(np.min(loads)):g} N) at slope "
+            f"{math.degrees(float(np.max(np.abs(p['slope'])))):g} deg with cg_height {float(np.max(p['cg_height'])):g} m"
+        )
+    if np.ndim(params.soil.n) == 0 and np.ndim(params.wheel_radius) == 0:
+        wheel = tm.WheelParams(params.wheel_radius, params.wheel_width)
+        slips = np.array([-0.9, 0.0, 1.0])
+        try:
+            tm.validate_operating_point(params.soil, wheel, float(np.max(loads)), slips, 0.0, prefix=f"{prefix}.wheel")
+        except ParameterError as error:
+            raise ParameterError(f"{prefix}.mass: the soil cannot carry the wheel loads ({error})") from None
+    return params
+
+
+def _static_loads_np(p, heading, steer):
+    """NumPy twin of :func:`wheel_loads` for validation: (N_0, N_1, N_2) (3, ...)."""
+    weight = p["mass"] * p["gravity"]
+    g_x = -np.sin(p["slope"]) * np.cos(heading)
+    g_y = np.sin(p["slope"]) * np.sin(heading)
+    ahead = p["wheelbase"] - p["caster_offset"] - p["steer_axis_offset"]
+    behind = p["steer_axis_offset"] + p["caster_offset"] * np.cos(steer)
+    side = -p["caster_offset"] * np.sin(steer)
+    normal = weight * np.cos(p["slope"])
+    rear = (ahead * normal - p["cg_height"] * weight * g_x) / (ahead + behind)
+    front = normal - rear
+    difference = (p["cg_height"] * weight * g_y - side * rear) / p["half_track"]
+    return np.stack([0.5 * (front + difference), 0.5 * (front - difference), rear])
+
+
+def rest_state(pose=(0.0, 0.0, 0.0), dtype=jnp.float32) -> RoverState:
+    """Rover at rest at ``pose`` (3,) [m, m, rad], PDW straight, motor integrators empty."""
+    zeros3 = jnp.zeros(3, dtype)
+    return RoverState(jnp.asarray(pose, dtype), zeros3, zeros3, zeros3, jnp.zeros((), dtype), zeros3)
+
+
+def rolling_state(params: RoverParams, speed, pose=(0.0, 0.0, 0.0), dtype=jnp.float32) -> RoverState:
+    """Rover driving straight at ``speed`` [m/s] with every wheel at zero slip (r ω = speed), PDW straight."""
+    state = rest_state(pose, dtype)
+    speed = jnp.asarray(speed, dtype)
+    return state._replace(
+        body_velocity=jnp.stack([speed, jnp.zeros((), dtype), jnp.zeros((), dtype)]),
+        wheel_speed=jnp.full((3,), speed / params.wheel_radius, dtype),
+    )
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Geometry, loads and forces
+
+
+def wheel_positions(params: RoverParams, steer_angle):
+    """(3, 2) [m] wheel-centre positions (x, y) in the body frame, origin at the centre of mass."""
+    ahead = params.wheelbase - params.caster_offset - params.steer_axis_offset
+    rear_x = -params.steer_axis_offset - params.caster_offset * jnp.cos(steer_angle)
+    rear_y = -params.caster_offset * jnp.sin(steer_angle)
+    x = jnp.stack([ahead, ahead, rear_x])
+    y = jnp.stack([params.half_track, -params.half_track, rear_y])
+    return jnp.stack([x, y], axis=-1)
+
+
+def in_plane_gravity(params: RoverParams, heading):
+    """(2,) [m/s²] gravity's component in the ground plane, in the body frame: −g sin α (cos ψ, −sin ψ)."""
+    scale = -params.gravity * jnp.sin(params.slope)
+    return jnp.stack([scale * jnp.cos(heading), -scale * jnp.sin(heading)])
+
+
+def wheel_loads(params: RoverParams, heading, steer_angle):
+    """(3,) [N] static normal loads (N_0, N_1, N_2) on the slope (module docstring).
+
+    Solves Σ N_i = m g cos α, Σ x_i N_i = h m g_x, Σ y_i N_i = h m g_y with the contacts under the wheel centres of
+    :func:`wheel_positions`.
+    """
+    positions = wheel_positions(params, steer_angle)
+    ahead, rear_x, rear_y = positions[0, 0], positions[2, 0], positions[2, 1]
+    gravity = in_plane_gravity(params, heading)
+    normal = params.mass * params.gravity * jnp.cos(params.slope)
+    rear = (ahead * normal - params.cg_height * params.mass * gravity[0]) / (ahead - rear_x)
+    front = normal - rear
+    difference = (params.cg_height * params.mass * gravity[1] - rear_y * rear) / params.half_track
+    return jnp.stack([0.5 * (front + difference), 0.5 * (front - difference), rear])
+
+
+class WheelContact(NamedTuple):
+    """One wheel's contact (wheel frame): drawbar_pull, lateral_force [N], soil_torque [N m], slip [-],
+    slip_angle [rad], sinkage [m]."""
+
+    drawbar_pull: jax.Array
+    lateral_force: jax.Array
+    soil_torque: jax.Array
+    slip: jax.Array
+    slip_angle: jax.Array
+    sinkage: jax.Array
+
+
+def wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity, lateral_velocity) -> WheelContact:
+    """Forces of one wheel on the soil from its spin and its centre's velocity (module docstring).
+
+    Args:
+      params: :class:`RoverParams` (soil, wheel size, regularisation).
+      load: W [N], scalar. wheel_speed: ω [rad/s], scalar.
+      longitudinal_velocity, lateral_velocity: V_x, V_y [m/s], the wheel centre's velocity in the wheel frame.
+
+    Returns:
+      :class:`WheelContact` from :func:`jaxtrack.terramechanics.wheel_forces`, mirrored for reverse travel and
+      faded out at rest.
+    """
+    floor = params.slip_velocity_floor
+    rim_speed = params.wheel_radius * wheel_speed
+    direction = jnp.where(rim_speed + longitudinal_velocity >= 0, 1.0, -1.0)
+    denominator = jnp.maximum(jnp.maximum(jnp.abs(rim_speed), jnp.abs(longitudinal_velocity)), floor)
+    slip = jnp.clip(direction * (rim_speed - longitudinal_velocity) / denominator, -0.9, 1.0)
+    # No clip on β (arctan bounds it by π/2): a clipped plateau would hide the lateral stiffness from the step's
+    # Jacobian. |β| > 1 rad extrapolates Ishigami's model (it is fitted for moderate slip angles).
+    slip_angle = jnp.arctan(lateral_velocity / jnp.sqrt(longitudinal_velocity**2 + floor**2))
+    wheel = tm.WheelParams(params.wheel_radius, params.wheel_width)
+    forces = tm.wheel_forces(params.soil, wheel, load, slip, slip_angle)
+    moving = jnp.tanh((longitudinal_velocity**2 + rim_speed**2) / params.rest_velocity_scale**2)
+    return WheelContact(
+        drawbar_pull=direction * moving * forces.drawbar_pull,
+        lateral_force=forces.lateral_force,
+        soil_torque=direction * moving * forces.torque,
+        slip=slip,
+        slip_angle=slip_angle,
+        sinkage=forces.sinkage,
+    )
+
+
+def motor_torque(params: RoverParams, command, wheel_speed, motor_integral):
+    """(3,) [N m] PI speed-loop torques sat(K_p (ω_c − ω) + K_i ξ, ± τ_max) and the unsaturated values (3,)."""
+    unsaturated = params.motor_kp * (command - wheel_speed) + params.motor_ki * motor_integral
+    limit = params.motor_torque_limit
+    return jnp.clip(unsaturated, -limit, limit), unsaturated
+
+
+def internal_force_torque(params: RoverParams, drawbar_pull, lateral_force, steer_angle):
+    """Internal force and torque between the PDW and the body, paper 2 eq. (4).
+
+    In the paper's clockwise convention (φ, F_L to the right): f_in = −F_DP cos φ + F_L sin φ,
+    T_in = (F_DP sin φ + F_L cos φ)(l₁ cos φ + l₂). With φ = −δ and F_L,paper = −F_L (this module's frames)::
+
+        f_in = −F_DP cos δ + F_L sin δ,   T_in = −(F_DP sin δ + F_L cos δ)(l₁ cos δ + l₂)
+
+    f_in is minus the PDW's force along the body x (positive: the PDW drags the body), T_in minus its yaw moment
+    about C from the body-lateral component (positive clockwise seen from above); both are the paper's numbers.
+
+    Args:
+      drawbar_pull, lateral_force: [N] the PDW's F_DP and F_L (wheel frame); steer_angle: δ [rad]; any
+      broadcastable shapes.
+
+    Returns:
+      (f_in [N], T_in [N m]).
+    """
+    cos_s, sin_s = jnp.cos(steer_angle), jnp.sin(steer_angle)
+    force = -drawbar_pull * cos_s + lateral_force * sin_s
+    lever = params.caster_offset * cos_s + params.steer_axis_offset
+    torque = -(drawbar_pull * sin_s + lateral_force * cos_s) * lever
+    return force, torque
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Continuous dynamics
+
+
+class _Frozen(NamedTuple):
+    """What one step holds constant: loads (3,), steering angle and rate, heading, commands."""
+
+    loads: jax.Array
+    steer_angle: jax.Array
+    steer_rate: jax.Array
+    heading: jax.Array
+    command: jax.Array
+
+
+def _fast_rhs(params: RoverParams, frozen: _Frozen, fast):
+    """d/dt of the fast states z (9,) and the wheel forces (9,) = (F_DP (3), F_L (3), T (3)) plus contacts."""
+    velocity, wheel_speed, integral = fast[0:3], fast[3:6], fast[6:9]
+    u, v, yaw_rate = velocity[0], velocity[1], velocity[2]
+    positions = wheel_positions(params, frozen.steer_angle)
+    headings = jnp.stack([jnp.zeros_like(frozen.steer_angle), jnp.zeros_like(frozen.steer_angle), frozen.steer_angle])
+    cos_h, sin_h = jnp.cos(headings), jnp.sin(headings)
+    body_vx = u - yaw_rate * positions[:, 1]
+    body_vy = v + yaw_rate * positions[:, 0]
+    longitudinal = cos_h * body_vx + sin_h * body_vy
+    swing = jnp.stack([0.0, 0.0, -params.caster_offset]).astype(fast.dtype) * frozen.steer_rate
+    lateral = -sin_h * body_vx + cos_h * body_vy + swing
+
+    contact = jax.vmap(wheel_contact, in_axes=(None, 0, 0, 0, 0))(
+        params, frozen.loads, wheel_speed, longitudinal, lateral
+    )
+    force_x = contact.drawbar_pull * cos_h - contact.lateral_force * sin_h
+    force_y = contact.drawbar_pull * sin_h + contact.lateral_force * cos_h
+    gravity = in_plane_gravity(params, frozen.heading)
+    moment = jnp.sum(positions[:, 0] * force_y - positions[:, 1] * force_x)
+    acceleration = jnp.stack(
+        [
+            jnp.sum(force_x) / params.mass + gravity[0] + v * yaw_rate,
+            jnp.sum(force_y) / params.mass + gravity[1] - u * yaw_rate,
+            moment / params.yaw_inertia,
+        ]
+    )
+    torque, unsaturated = motor_torque(params, frozen.command, wheel_speed, integral)
+    spin = (torque - contact.soil_torque) / params.wheel_inertia
+    error = frozen.command - wheel_speed
+    winding_up = (jnp.abs(unsaturated) > params.motor_torque_limit) & (jnp.sign(error) == jnp.sign(unsaturated))
+    integral_rate = jnp.where(winding_up, 0.0, error)
+    rate = jnp.concatenate([acceleration, spin, integral_rate])
+    forces = jnp.concatenate([contact.drawbar_pull, contact.lateral_force, contact.soil_torque])
+    return rate, (forces, contact, torque)
+
+
+def _steer_target(params: RoverParams, control: RoverControl):
+    return jnp.clip(control.steer_angle, -params.steer_limit, params.steer_limit) + params.steer_offset
+
+
+def _steer_rate(params: RoverParams, steer_angle, control: RoverControl):
+    """δ̇ [rad/s] of the rate-limited first-order steering servo."""
+    lag = (_steer_target(params, control) - steer_angle) / params.steer_time_constant
+    return jnp.clip(lag, -params.steer_rate_limit, params.steer_rate_limit)
+
+
+def _fast_vector(state: RoverState):
+    return jnp.concatenate([state.body_velocity, state.wheel_speed, state.motor_integral])
+
+
+def state_derivative(params: RoverParams, state: RoverState, control: RoverControl) -> RoverState:
+    """Continuous-time dynamics d(state)/dt (module docstring), loads from the static balance at (ψ, δ).
+
+    Args:
+      params: :class:`RoverParams`; state: :class:`RoverState`; control: :class:`RoverControl`.
+
+    Returns:
+      :class:`RoverState` of time derivatives (same structure, units per second).
+    """
+    steer_rate = _steer_rate(params, state.steer_angle, control)
+    heading = state.pose[2]
+    frozen = _Frozen(
+        wheel_loads(params, heading, state.steer_angle), state.steer_angle, steer_rate, heading, control.wheel_speed
+    )
+    rate, _ = _fast_rhs(params, frozen, _fast_vector(state))
+    u, v = state.body_velocity[0], state.body_velocity[1]
+    pose_rate = jnp.stack(
+        [u * jnp.cos(heading) - v * jnp.sin(heading), u * jnp.sin(heading) + v * jnp.cos(heading), state.body_velocity[2]]
+    )
+    return RoverState(pose_rate, rate[0:3], rate[3:6], state.wheel_speed, steer_rate, rate[6:9])
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Discrete stepper
+
+
+def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> tuple[RoverState, RoverOutput]:
+    """Advance one rover by one sub-step ``dt`` [s] under zero-order-hold commands (module docstring, Integrator).
+
+    Args:
+      params: :class:`RoverParams`; state: :class:`RoverState`; control: :class:`RoverControl`; dt: [s].
+
+    Returns:
+      (new :class:`RoverState`, :class:`RoverOutput` of the step).
+    """
+    dtype = state.pose.dtype
+    dt = jnp.asarray(dt, dtype)
+    target = _steer_target(params, control)
+    decay = jnp.exp(-dt / params.steer_time_constant)
+    reach = params.steer_rate_limit * dt
+    steer = state.steer_angle + jnp.clip((target - state.steer_angle) * (1.0 - decay), -reach, reach)
+    steer_rate = (steer - state.steer_angle) / dt
+    steer_mid = 0.5 * (state.steer_angle + steer)
+    heading = state.pose[2]
+    frozen = _Frozen(wheel_loads(params, heading, steer_mid), steer_mid, steer_rate, heading, control.wheel_speed)
+
+    def rhs(fast):
+        rate, (forces, contact, torque) = _fast_rhs(params, frozen, fast)
+        return (rate, forces), (rate, forces, contact, torque)
+
+    # One forward-mode pass: the primal (returned as aux) is evaluated once, the 9 tangents are batched.
+    fast = _fast_vector(state)
+    (jacobian, force_jacobian), (rate, forces, contact, torque) = jax.jacfwd(rhs, has_aux=True)(fast)
+    increment = dt * jnp.linalg.solve(jnp.eye(FAST_STATES, dtype=dtype) - dt * jacobian, rate)
+    new_fast = fast + increment
+    applied = forces + force_jacobian @ increment  # the forces the linearly implicit step applied
+
+    velocity, wheel_speed, integral = new_fast[0:3], new_fast[3:6], new_fast[6:9]
+    mid_heading = heading + 0.5 * dt * velocity[2]
+    cos_h, sin_h = jnp.cos(mid_heading), jnp.sin(mid_heading)
+    pose = state.pose + dt * jnp.stack(
+        [velocity[0] * cos_h - velocity[1] * sin_h, velocity[0] * sin_h + velocity[1] * cos_h, velocity[2]]
+    )
+    new_state = RoverState(pose, velocity, wheel_speed, state.wheel_angle + dt * wheel_speed, steer, integral)
+
+    drawbar_pull, lateral_force, soil_torque = applied[0:3], applied[3:6], applied[6:9]
+    internal_force, internal_torque = internal_force_torque(params, drawbar_pull[2], lateral_force[2], steer_mid)
+    body_rate = (velocity - state.body_velocity) / dt
+    specific_force = jnp.stack(
+        [body_rate[0] - velocity[1] * velocity[2], body_rate[1] + velocity[0] * velocity[2]]
+    )
+    output = RoverOutput(
+        drawbar_pull=drawbar_pull,
+        lateral_force=lateral_force,
+        soil_torque=soil_torque,
+        motor_torque=torque,
+        slip=contact.slip,
+        slip_angle=contact.slip_angle,
+        sinkage=contact.sinkage,
+        load=frozen.loads,
+        internal_force=internal_force,
+        internal_torque=internal_torque,
+        specific_force=specific_force,
+    )
+    return new_state, output
+
+
+def contact_output(params: RoverParams, state: RoverState, control: RoverControl | None = None) -> RoverOutput:
+    """Forces and contacts at ``state`` itself (no step; specific force from :func:`state_derivative`)."""
+    dtype = state.pose.dtype
+    if control is None:
+        control = RoverControl(jnp.zeros(3, dtype), jnp.asarray(state.steer_angle - params.steer_offset, dtype))
+    steer_rate = _steer_rate(params, state.steer_angle, control)
+    heading = state.pose[2]
+    frozen = _Frozen(
+        wheel_loads(params, heading, state.steer_angle), state.steer_angle, steer_rate, heading, control.wheel_speed
+    )
+    rate, (_, contact, torque) = _fast_rhs(params, frozen, _fast_vector(state))
+    velocity = state.body_velocity
+    internal_force, internal_torque = internal_force_torque(
+        params, contact.drawbar_pull[2], contact.lateral_force[2], state.steer_angle
+    )
+    specific_force = jnp.stack([rate[0] - velocity[1] * velocity[2], rate[1] + velocity[0] * velocity[2]])
+    return RoverOutput(
+        contact.drawbar_pull, contact.lateral_force, contact.soil_torque, torque, contact.slip, contact.slip_angle,
+        contact.sinkage, frozen.loads, internal_force, internal_torque, specific_force,
+    )
+
+
+def zero_output(params: RoverParams, state: RoverState) -> RoverOutput:
+    """Output before the first step: the contact at the initial state with zero speed commands and the steering
+    held (so a rover started rolling reads its real forces at tick 0)."""
+    return contact_output(params, state)
+
+
+@dataclasses.dataclass(frozen=True)
+class RoverVehicle:
+    """The rover plant as an engine component (no numeric state: parameters are passed to each call)."""
+
+    def step(self, params: RoverParams, state: RoverState, control: RoverControl, dt):
+        """:func:`step`; ``control`` is a :class:`RoverControl`."""
+        return step(params, state, control, dt)
+
+    def zero_output(self, params: RoverParams, state: RoverState) -> RoverOutput:
+        """:func:`zero_output`."""
+        return zero_output(params, state)
+
+
+def state_to_vector(state: RoverState):
+    """Flatten a :class:`RoverState` to (16,) [X, Y, ψ, u, v, ω_z, ω_0..2, θ_0..2, δ, ξ_0..2]."""
+    return jnp.concatenate(
+        [state.pose, state.body_velocity, state.wheel_speed, state.wheel_angle, state.steer_angle[None],
+         state.motor_integral]
+    )
+
+
+def vector_to_state(vector) -> RoverState:
+    """Inverse of :func:`state_to_vector`."""
+    return RoverState(vector[0:3], vector[3:6], vector[6:9], vector[9:12], vector[12], vector[13:16])
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Sensors
+
+
+class RoverSensorParams(NamedTuple):
+    """Six-axis force sensor at the PDW axle (paper: SRI 3705C) and the encoders (HEDM 5540).
+
+    Fields:
+      force_noise_std: [N] white noise per sample on F_DP and F_L.
+      force_bias_std: [N] std of a constant per-rollout bias per axis (drawn from the init key).
+    """
+
+    force_noise_std: jax.Array
+    force_bias_std: jax.Array
+
+
+class RoverSensorState(NamedTuple):
+    """force_bias: (2,) [N] the per-rollout bias of (F_DP, F_L)."""
+
+    force_bias: jax.Array
+
+
+class RoverMeasurement(NamedTuple):
+    """What a controller sees at one tick.
+
+    Fields:
+      drawbar_pull: () [N] F_DP at the PDW (wheel frame, averaged over the last control period, plus noise).
+      lateral_force: () [N] F_L at the PDW (same).
+      wheel_speed: (3,) [rad/s] encoder wheel speeds at the tick.
+      steer_angle: () [rad] steering encoder at the tick.
+    """
+
+    drawbar_pull: jax.Array
+    lateral_force: jax.Array
+    wheel_speed: jax.Array
+    steer_angle: jax.Array
+
+
+SENSOR_RANGES = {"force_noise_std": (0.0, 1e4), "force_bias_std": (0.0, 1e4)}
+
+
+def sensor_default_params(dtype=jnp.float32, **overrides) -> RoverSensorParams:
+    """Force noise 0.5 N per sample (≈ 0.25 % of a 200 N full scale, the order of a strain-gauge 6-axis sensor's
+    noise), no bias; validated."""
+    values = fill_defaults(dict(force_noise_std=0.5, force_bias_std=0.0), overrides, "rover-sensor")
+    params = RoverSensorParams(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
+    check_ranges(params, SENSOR_RANGES, "rover_sensors")
+    return params
+
+
+def sensors_init(params: RoverSensorParams, plant_state: RoverState, key) -> RoverSensorState:
+    """Draw the per-rollout force bias from ``key``."""
+    dtype = plant_state.pose.dtype
+    return RoverSensorState(params.force_bias_std * jax.random.normal(key, (2,), dtype))
+
+
+def sensors_step(params: RoverSensorParams, state: RoverSensorState, plant_state: RoverState, plant_output, time, key):
+    """Sample the PDW force sensor (the plant output averaged over the last control period, an ideal anti-aliasing
+    filter with a one-period delay) with N(0, σ²) noise from ``key``, and the encoders at the tick.
+
+    Returns:
+      (state, :class:`RoverMeasurement`).
+    """
+    dtype = plant_state.pose.dtype
+    noise = params.force_noise_std * jax.random.normal(key, (2,), dtype)
+    force = jnp.stack([plant_output.drawbar_pull[2], plant_output.lateral_force[2]]) + state.force_bias + noise
+    measurement = RoverMeasurement(force[0], force[1], plant_state.wheel_speed, plant_state.steer_angle)
+    return state, measurement
+
+
+@dataclasses.dataclass(frozen=True)
+class RoverSensors:
+    """PDW six-axis force sensor and encoders as an engine sensor component."""
+
+    def init(self, params: RoverSensorParams, plant_state: RoverState, key) -> RoverSensorState:
+        """:func:`sensors_init`."""
+        return sensors_init(params, plant_state, key)
+
+    def step(self, params: RoverSensorParams, state: RoverSensorState, plant_state, plant_output, time, key):
+        """:func:`sensors_step`."""
+        return sensors_step(params, state, plant_state, plant_output, time, key)

@@ -1,0 +1,410 @@
+"""The three-wheeled rover with a pseudo-driven wheel (jaxtrack.plants.rover) and its IKC/VFC controllers
+(jaxtrack.controllers.pdw), paper 2.
+
+Ground truth: the static balance written out by hand; the zero-drawbar-pull slip found by bisection on
+``terramechanics.wheel_forces`` directly; Newton's law with forces recomputed by ``wheel_forces``; the closed form of a
+free-rolling rover with wheel inertia; SciPy's Radau on ``state_derivative``; eqs. (1)–(3) by hand. Float64 (conftest)
+unless a test says float32. The closed-loop comparison runs once per module (two batched rollouts).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from jaxtrack import engine
+from jaxtrack import terramechanics as tm
+from jaxtrack.controllers import adrc, pdw
+from jaxtrack.errors import ParameterError
+from jaxtrack.plants import rover
+
+F64 = jnp.float64
+SPEED = 0.055  # [m/s], paper 2 Tasks 1–2
+# A nearly rigid soil: sinkage 0.1–0.25 mm under the rover's loads, shear modulus 1 mm.
+STIFF_SOIL = tm.SoilParams(n=1.0, k_c=0.0, k_phi=1e9, c=1e4, phi=math.radians(35.0), K=1e-3, c1=0.43, c2=0.32)
+PLANT_DT = 0.002  # [s]
+
+
+@jax.jit
+def simulate_to(params, state, control, dt, num_steps):
+    """``num_steps`` (traced: one compilation for every length and step size) plant steps of ``dt`` under a constant
+    control; returns the final state and the last step's output."""
+
+    def body(_, carry):
+        return rover.step(params, carry[0], control, dt)
+
+    return jax.lax.fori_loop(0, num_steps, body, (state, rover.zero_output(params, state)))
+
+
+def constant_speed_control(speed, dtype=F64):
+    return rover.RoverControl(jnp.full(3, speed / 0.14, dtype), jnp.zeros((), dtype))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Static balance
+
+
+@pytest.mark.parametrize("slope_deg, heading, steer", [(0.0, 0.0, 0.0), (10.0, 0.0, 0.3), (10.0, 2.0, -0.7), (-5.0, 1.0, 1.2)])
+def test_static_loads_carry_the_weight_and_balance_the_moments(slope_deg, heading, steer):
+    params = rover.default_params("hit_lss1", slope_deg, F64)
+    loads = np.asarray(rover.wheel_loads(params, heading, steer))
+    positions = np.asarray(rover.wheel_positions(params, steer))
+    mass, g, h, alpha = 35.0, 9.81, 0.20, math.radians(slope_deg)
+    # In-plane gravity in the body frame, by hand: the slope rises along +X.
+    g_x, g_y = -g * math.sin(alpha) * math.cos(heading), g * math.sin(alpha) * math.sin(heading)
+    assert np.all(loads > 0)
+    np.testing.assert_allclose(loads.sum(), mass * g * math.cos(alpha), rtol=1e-12)
+    np.testing.assert_allclose(positions[:, 0] @ loads, h * mass * g_x, atol=1e-10)
+    np.testing.assert_allclose(positions[:, 1] @ loads, h * mass * g_y, atol=1e-10)
+
+
+def test_flat_ground_load_split_follows_from_the_papers_lengths():
+    params = rover.default_params("hit_lss1", 0.0, F64)
+    loads = np.asarray(rover.wheel_loads(params, 0.0, 0.0))
+    ahead = 0.446 - 0.03116 - 0.36461  # C lies 50.2 mm behind the front axle
+    weight = 35.0 * 9.81
+    np.testing.assert_allclose(loads, [0.5 * weight * (1 - ahead / 0.446)] * 2 + [weight * ahead / 0.446], rtol=1e-12)
+    uphill = np.asarray(rover.wheel_loads(rover.default_params("hit_lss1", 10.0, F64), 0.0, 0.0))
+    assert uphill[2] > 1.6 * loads[2]  # climbing moves load onto the PDW (64.8 N against 38.7 N)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Plant against ground truth
+
+
+def zero_pull_slip(params):
+    """Common slip s* of the three wheels at which Σ F_DP = 0 on flat ground, by bisection on wheel_forces."""
+    wheel = tm.WheelParams(params.wheel_radius, params.wheel_width)
+    loads = rover.wheel_loads(params, 0.0, 0.0)
+    total_pull = jax.jit(lambda slip: jnp.sum(jax.vmap(lambda w: tm.wheel_forces(params.soil, wheel, w, slip).drawbar_pull)(loads)))
+    low, high = 0.0, 0.5
+    for _ in range(50):
+        middle = 0.5 * (low + high)
+        low, high = (middle, high) if float(total_pull(middle)) < 0 else (low, middle)
+    return 0.5 * (low + high)
+
+
+@pytest.mark.parametrize("soil", ["stiff", "hit_lss1"])
+def test_straight_drive_settles_at_the_speed_where_the_drawbar_pulls_cancel(soil):
+    params = rover.default_params(STIFF_SOIL if soil == "stiff" else soil, 0.0, F64)
+    final, output = simulate_to(params, rover.rest_state(dtype=F64), constant_speed_control(SPEED), PLANT_DT, 1500)
+    slip = zero_pull_slip(params)
+    final_speed = float(final.body_velocity[0])
+    # Equal wheel speeds r ω = 55 mm/s share one slip; after 3 s the body speed is r ω (1 − s*).
+    np.testing.assert_allclose(final_speed, SPEED * (1.0 - slip), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(output.slip), slip, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(final.wheel_speed), SPEED / 0.14, rtol=1e-9)  # PI: no droop
+    assert abs(float(final.body_velocity[2])) < 1e-12 and abs(float(final.pose[1])) < 1e-12
+    if soil == "stiff":
+        assert slip < 0.01 and abs(final_speed - SPEED) < 0.01 * SPEED  # nearly rigid: the commanded speed
+    else:
+        assert 0.05 < slip < 0.12  # soft soil: ≈ 8 % slip (50.8 mm/s)
+
+
+def test_free_rolling_down_a_slope_accelerates_as_gravity_minus_resistance():
+    # Motors off (K_p = K_i = 0: zero torque), heading straight down a 10° slope of the nearly rigid soil.
+    params = rover.default_params(STIFF_SOIL, 10.0, F64, motor_kp=0.0, motor_ki=0.0)
+    start = rover.rolling_state(params, 0.05, pose=(0.0, 0.0, math.pi), dtype=F64)
+    control = constant_speed_control(0.0)
+    states = {n: simulate_to(params, start, control, PLANT_DT, n) for n in (500, 1400, 1401)}
+    mass, g, alpha, inertia, radius = 35.0, 9.81, math.radians(10.0), 0.05, 0.14
+    wheel = tm.WheelParams(params.wheel_radius, params.wheel_width)
+    # (i) Newton's law along the body x at step 1400, the wheel forces recomputed by wheel_forces at the step's
+    # slips, slip angles and loads (not taken from the plant).
+    (before, _), (after, output) = states[1400], states[1401]
+    acceleration = float(after.body_velocity[0] - before.body_velocity[0]) / PLANT_DT
+    pull = jax.jit(jax.vmap(lambda w, s, b: tm.wheel_forces(params.soil, wheel, w, s, b).drawbar_pull))
+    recomputed = np.asarray(pull(output.load, output.slip, output.slip_angle))
+    np.testing.assert_allclose(acceleration, g * math.sin(alpha) + recomputed.sum() / mass, rtol=2e-4)
+    # (ii) Gravity minus resistance: rigid rolling with the wheels' spin inertia, less the compaction resistance
+    # R_i = −F_DP(s = 0) of each wheel (the free wheels roll at |s| < 1 %). Measured: 1.183 m/s² against 1.203.
+    resistance = -float(np.sum(pull(output.load, jnp.zeros(3), jnp.zeros(3))))
+    expected = (mass * g * math.sin(alpha) - resistance) / (mass + 3.0 * inertia / radius**2)
+    mean_acceleration = float(states[1400][0].body_velocity[0] - states[500][0].body_velocity[0]) / (900 * PLANT_DT)
+    np.testing.assert_allclose(mean_acceleration, expected, rtol=0.03)
+    np.testing.assert_allclose(mean_acceleration, acceleration, rtol=1e-3)  # steady acceleration
+    assert mean_acceleration < g * math.sin(alpha) * mass / (mass + 3.0 * inertia / radius**2)
+    assert np.all(np.abs(np.asarray(output.slip)) < 0.15)
+    assert np.all(np.asarray(output.motor_torque) == 0.0)
+
+
+def test_free_rolling_rover_does_not_run_away_down_soft_soil():
+    # HIT-LSS1: the free wheels' motion resistance (≈ 0.19 W at the front) exceeds tan 10°, so the rover stops
+    # (creeping below the rest-regularisation speed v_s = 2 mm/s).
+    params = rover.default_params("hit_lss1", 10.0, F64, motor_kp=0.0, motor_ki=0.0)
+    start = rover.rolling_state(params, 0.05, pose=(0.0, 0.0, math.pi), dtype=F64)
+    final, _ = simulate_to(params, start, constant_speed_control(0.0), PLANT_DT, 1500)
+    assert 0.0 < float(final.body_velocity[0]) < 2e-3
+
+
+def radau_reference(params, state, control, horizon):
+    def rhs(vector):
+        return rover.state_to_vector(rover.state_derivative(params, rover.vector_to_state(vector), control))
+
+    rhs_jit, jacobian = jax.jit(rhs), jax.jit(jax.jacfwd(rhs))
+    solution = solve_ivp(
+        lambda t, y: np.asarray(rhs_jit(y)),
+        (0.0, horizon),
+        np.asarray(rover.state_to_vector(state)),
+        method="Radau",
+        rtol=1e-8,
+        atol=1e-12,
+        jac=lambda t, y: np.asarray(jacobian(y)),
+    )
+    assert solution.success, solution.message
+    return solution.y[:, -1]
+
+
+def test_stepper_converges_to_radau_at_first_order():
+    # Climbing 10° on HIT-LSS1 while turning, steering against the rate limit, wheels off their commands.
+    params = rover.default_params("hit_lss1", 10.0, F64, steer_offset=0.03)
+    state = rover.RoverState(
+        pose=jnp.array([0.1, -0.2, 0.3]),
+        body_velocity=jnp.array([0.05, 0.003, 0.02]),
+        wheel_speed=jnp.array([0.40, 0.42, 0.36]),
+        wheel_angle=jnp.zeros(3),
+        steer_angle=jnp.asarray(-0.05),
+        motor_integral=jnp.array([0.001, -0.002, 0.0]),
+    )
+    control = rover.RoverControl(jnp.array([0.38, 0.41, 0.40]), jnp.asarray(0.1))
+    horizon = 0.25
+    reference = radau_reference(params, state, control, horizon)
+    errors = []
+    for dt in (1e-3, 5e-4):
+        final = np.asarray(rover.state_to_vector(simulate_to(params, state, control, dt, round(horizon / dt))[0]))
+        errors.append(np.abs(final - reference))
+    coarse, fine = errors
+    # Measured at dt = 1 ms: position 1.2e-5 m; u, v 5.0e-6, 1.0e-6 m/s; yaw rate 2.0e-5 rad/s; wheel speeds
+    # ≤ 2.9e-6 rad/s; halving dt halves each (first order, dominated by the pose update with the end-of-step
+    # velocities). Radau's own error (rtol 1e-8) is below 1e-9.
+    assert np.hypot(*coarse[:2]) < 2e-5 and coarse[3:5].max() < 1e-5 and coarse[5] < 4e-5 and coarse[6:9].max() < 1e-5
+    assert coarse[12] < 1e-12  # the steering servo is solved exactly
+    for index in (0, 3, 5, 6, 8):
+        assert 1.7 < coarse[index] / fine[index] < 2.3, (index, coarse[index], fine[index])
+
+
+def test_float32_plant_is_finite_and_close_to_float64():
+    params32 = rover.default_params("hit_lss1", 0.0, jnp.float32, steer_offset=0.03)
+    params64 = rover.default_params("hit_lss1", 0.0, F64, steer_offset=0.03)
+    control32 = constant_speed_control(SPEED, jnp.float32)
+    final32 = simulate_to(params32, rover.rest_state(dtype=jnp.float32), control32, jnp.float32(PLANT_DT), 1000)
+    final64 = simulate_to(params64, rover.rest_state(dtype=F64), constant_speed_control(SPEED), PLANT_DT, 1000)
+    for leaf in jax.tree.leaves(final32):
+        assert leaf.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(leaf)))
+    state32, state64 = final32[0], final64[0]
+    np.testing.assert_allclose(np.asarray(state32.body_velocity), np.asarray(state64.body_velocity), atol=2e-5)
+    np.testing.assert_allclose(np.asarray(state32.pose), np.asarray(state64.pose), atol=2e-5)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Inverse kinematics, eqs. (1)–(3)
+
+
+def test_inverse_kinematics_by_hand():
+    params = pdw.ikc_default_params(F64)
+    speeds, steer = pdw.inverse_kinematics(params, 0.055, 0.2)
+    r, d, length = 0.14, 0.25, 0.446
+    left, right = (0.055 - 0.2 * d) / r, (0.055 + 0.2 * d) / r  # 0.035714, 0.75 rad/s
+    np.testing.assert_allclose(np.asarray(speeds[:2]), [left, right], rtol=1e-12)
+    # Eq. (1): v3/R2 = ω_b with R2 = √(R_m² + L²), R_m = v_b/ω_b = 0.275 m → v3 = 0.104793 m/s.
+    np.testing.assert_allclose(float(speeds[2]), 0.2 * math.hypot(0.055 / 0.2, length) / r, rtol=1e-12)
+    np.testing.assert_allclose(float(speeds[2]), 0.748524, rtol=1e-6)
+    # Eq. (3) with the paper's clockwise φ = −δ: φ = arctan(L(ω2 − ω1)/(d(ω2 + ω1))) = 1.018266 rad.
+    np.testing.assert_allclose(-float(steer), math.atan(length * (right - left) / (d * (right + left))), rtol=1e-12)
+    np.testing.assert_allclose(float(steer), -1.018266, rtol=1e-6)
+    # Rigid-body check: the point L behind the axle midpoint moves with (v_b, −ω_b L).
+    np.testing.assert_allclose(float(steer), math.atan2(-0.2 * length, 0.055), rtol=1e-12)
+    straight, zero_steer = pdw.inverse_kinematics(params, 0.055, 0.0)
+    np.testing.assert_allclose(np.asarray(straight), 0.055 / r, rtol=1e-12)
+    assert float(zero_steer) == 0.0
+
+
+def test_internal_force_is_eq_4_in_the_papers_convention():
+    params = rover.default_params("hit_lss1", 0.0, F64)
+    drawbar_pull, lateral_force, steer = 12.0, -5.0, 0.2
+    force, torque = rover.internal_force_torque(params, drawbar_pull, lateral_force, steer)
+    phi, lateral_paper = -steer, -lateral_force  # clockwise angle, force to the right
+    np.testing.assert_allclose(float(force), -drawbar_pull * math.cos(phi) + lateral_paper * math.sin(phi), rtol=1e-12)
+    np.testing.assert_allclose(
+        float(torque),
+        (drawbar_pull * math.sin(phi) + lateral_paper * math.cos(phi)) * (0.03116 * math.cos(phi) + 0.36461),
+        rtol=1e-12,
+    )
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Component protocol
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, F64])
+def test_components_keep_their_tree_structure_and_dtypes(dtype):
+    plant_params = rover.default_params("lete_sand", 5.0, dtype)
+    sensor_params = rover.sensor_default_params(dtype)
+    state = rover.rest_state(dtype=dtype)
+    control = constant_speed_control(SPEED, dtype)
+    new_state, output = jax.eval_shape(functools.partial(rover.step, dt=0.002), plant_params, state, control)
+    assert jax.tree.structure(new_state) == jax.tree.structure(state)
+    assert all(a.dtype == b.dtype and a.shape == b.shape for a, b in zip(jax.tree.leaves(new_state), jax.tree.leaves(state)))
+    zero = jax.eval_shape(rover.zero_output, plant_params, state)
+    assert jax.tree.structure(zero) == jax.tree.structure(output)
+    assert all(leaf.dtype == dtype for leaf in jax.tree.leaves(output))
+    sensors = rover.RoverSensors()
+    key = jax.random.PRNGKey(1)
+    sensor_state = sensors.init(sensor_params, state, key)
+    sensor_state2, measurement = jax.eval_shape(sensors.step, sensor_params, sensor_state, state, zero, 0.0, key)
+    assert jax.tree.structure(sensor_state2) == jax.tree.structure(sensor_state)
+    for controller, params in ((pdw.IKCController(), pdw.ikc_default_params(dtype)), (pdw.VFCController(), pdw.vfc_default_params(dtype))):
+        measurement_value = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), measurement)
+        controller_state = controller.init(params, measurement_value)
+        next_state, command, info = jax.eval_shape(controller.step, params, controller_state, measurement_value, jnp.asarray(0.5, dtype))
+        assert jax.tree.structure(next_state) == jax.tree.structure(controller_state)
+        assert all(
+            a.dtype == b.dtype and a.shape == b.shape
+            for a, b in zip(jax.tree.leaves(next_state), jax.tree.leaves(controller_state))
+        )
+        assert jax.tree.structure(command) == jax.tree.structure(control)
+        assert command.wheel_speed.shape == (3,) and command.wheel_speed.dtype == dtype
+        assert isinstance(info, pdw.PDWInfo) and info.internal_force.shape == ()
+
+
+def test_sensor_noise_comes_from_the_key():
+    params = rover.sensor_default_params(F64, force_bias_std=1.0)
+    state = rover.rest_state(dtype=F64)
+    three = jnp.array([1.0, 2.0, 3.0])
+    output = rover.RoverOutput(*([three] * 8), jnp.zeros(()), jnp.zeros(()), jnp.zeros(2))._replace(
+        lateral_force=jnp.array([0.0, 0.0, -4.0])
+    )
+    sensors = rover.RoverSensors()
+    sensor_state = sensors.init(params, state, jax.random.PRNGKey(3))
+    readings = [sensors.step(params, sensor_state, state, output, 0.0, jax.random.PRNGKey(k))[1] for k in (5, 5, 6)]
+    assert float(readings[0].drawbar_pull) == float(readings[1].drawbar_pull)
+    assert float(readings[0].drawbar_pull) != float(readings[2].drawbar_pull)
+    measured = np.array([float(readings[0].drawbar_pull), float(readings[0].lateral_force)])
+    noise = measured - np.array([3.0, -4.0]) - np.asarray(sensor_state.force_bias)  # the PDW's (index 2) forces
+    assert np.all(np.abs(noise) < 5 * 0.5) and np.all(noise != 0.0)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Closed loop: VFC against IKC (paper 2, Tasks 1–2)
+
+HORIZON = 8.0  # [s]
+WINDOW = slice(400, 800)  # t in [4, 8) s, after the 1 s speed ramp and the loops' transients
+SCENARIOS = [("hit_lss1", 0.0), ("lete_sand", 0.0), ("lete_sand", 10.0), ("hit_lss1", 10.0)]
+STEER_OFFSET = 0.05  # [rad] a 2.9° zero error of the steering: IKC holds the PDW misaligned
+
+
+def stack(trees):
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+@pytest.fixture(scope="module")
+def closed_loops():
+    """IKC and VFC on the four scenarios, one batched rollout each; per-scenario metrics over WINDOW."""
+    plants = stack([rover.default_params(name, slope, F64, steer_offset=STEER_OFFSET) for name, slope in SCENARIOS])
+    start = rover.rest_state(dtype=F64)._replace(steer_angle=jnp.asarray(STEER_OFFSET, F64))
+    states = stack([start] * len(SCENARIOS))
+    keys = jax.random.split(jax.random.PRNGKey(0), len(SCENARIOS))
+    results = {}
+    for name, controller, params in (
+        ("ikc", pdw.IKCController(), pdw.ikc_default_params(F64)),
+        ("vfc", pdw.VFCController(), pdw.vfc_default_params(F64)),
+    ):
+        # 2 plant sub-steps of 5 ms (the stepper is L-stable; 5 sub-steps change these means by < 2 %).
+        loop = engine.ClosedLoop(rover.RoverVehicle(), rover.RoverSensors(), controller, pdw.CONTROL_PERIOD, 2)
+        loop_params = engine.LoopParams(plants, rover.sensor_default_params(F64), params)
+        _, record = engine.batch_rollout_jit(
+            loop, loop_params, states, keys, round(HORIZON / pdw.CONTROL_PERIOD),
+            params_axes=engine.LoopParams(0, None, None), state_axes=0,
+        )
+        output = record.output
+        results[name] = dict(
+            record=record,
+            drawbar_pull=np.abs(np.asarray(output.drawbar_pull[:, WINDOW, 2])).mean(axis=1),
+            lateral_force=np.abs(np.asarray(output.lateral_force[:, WINDOW, 2])).mean(axis=1),
+            internal_force=np.abs(np.asarray(output.internal_force[:, WINDOW])).mean(axis=1),
+            internal_torque=np.abs(np.asarray(output.internal_torque[:, WINDOW])).mean(axis=1),
+            speed=np.asarray(record.plant.body_velocity[:, WINDOW, 0]).mean(axis=1),
+        )
+    return results
+
+
+def test_batched_closed_loops_over_soils_and_slopes_are_finite(closed_loops):
+    for name in ("ikc", "vfc"):
+        record = closed_loops[name]["record"]
+        for leaf in jax.tree.leaves((record.plant, record.output, record.info)):
+            assert leaf.shape[:2] == (len(SCENARIOS), 800) and np.all(np.isfinite(np.asarray(leaf)))
+        speed = closed_loops[name]["speed"]
+        assert speed[0] > speed[3] and speed[1] > speed[2]  # climbing is slower on either soil
+    # IKC's pushing PDW climbs 10° on both soils; without its push the front wheels alone cannot climb HIT-LSS1
+    # (they need F_DP/W = 0.22, the soil gives at most 0.20 at 137 N), and on LETE sand they climb at ≈ 70 % slip
+    # (the paper's VFC: 11.3 mm/s, 79 %).
+    assert np.all(closed_loops["ikc"]["speed"] > 0.02)
+    assert closed_loops["vfc"]["speed"][3] < 0.0 < closed_loops["vfc"]["speed"][2] < closed_loops["ikc"]["speed"][2]
+    info = closed_loops["vfc"]["record"].info
+    np.testing.assert_allclose(np.asarray(info.wheel_speed_command[:, -1, :2]), SPEED / 0.14, rtol=1e-12)
+
+
+@pytest.mark.parametrize("scenario", [0, 2], ids=["hit_lss1-flat", "lete_sand-10deg-up"])
+def test_vfc_drives_the_pdw_forces_far_below_ikc(closed_loops, scenario):
+    ikc, vfc = closed_loops["ikc"], closed_loops["vfc"]
+    # Measured (2 sub-steps, t in [4, 8) s), mean |F_DP|, |F_L|, |f_in|, |T_in| [N, N, N, N m]:
+    #   hit_lss1 flat:  IKC  0.60, 1.68,  0.69, 0.65   VFC 0.11, 0.09, 0.11, 0.04
+    #   lete_sand 10°:  IKC 10.68, 0.08, 10.66, 0.24   VFC 0.16, 0.16, 0.16, 0.06
+    assert vfc["drawbar_pull"][scenario] < 0.3 * ikc["drawbar_pull"][scenario]
+    assert vfc["internal_force"][scenario] < 0.3 * ikc["internal_force"][scenario]
+    if scenario == 0:  # the misaligned PDW of IKC slides sideways on the straight path; VFC steers it out
+        assert vfc["lateral_force"][scenario] < 0.2 * ikc["lateral_force"][scenario]
+        assert vfc["internal_torque"][scenario] < 0.2 * ikc["internal_torque"][scenario]
+    else:  # climbing, IKC's PDW pushes the body with ~11 N; VFC leaves both forces near the sensor noise
+        assert ikc["drawbar_pull"][scenario] > 8.0
+        assert vfc["drawbar_pull"][scenario] < 0.5 and vfc["lateral_force"][scenario] < 0.5
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Validation
+
+
+@pytest.mark.parametrize(
+    "build, field",
+    [
+        (lambda: rover.default_params(mass=-1.0), "rover.mass"),
+        (lambda: rover.default_params(wheel_radius=float("nan")), "rover.wheel_radius"),
+        (lambda: rover.default_params(steer_offset=1.0), "rover.steer_offset"),
+        (lambda: rover.default_params(slope_deg=60.0), "rover.slope"),
+        (lambda: rover.default_params(slope_deg=20.0), "rover.slope"),  # the PDW lifts off heading downhill
+        (lambda: rover.default_params(wheelbase=0.3), "rover.wheelbase"),
+        (lambda: rover.default_params("snow", mass=2000.0), "rover.mass"),
+        (lambda: rover.default_params(soil="mud"), "terrain.soil"),
+        (lambda: rover.default_params(tyre_pressure=1.0), "rover parameter(s): tyre_pressure"),
+        (lambda: rover.default_params(tm.soil("hit_lss1")._replace(K=-1.0)), "rover.soil.K"),
+        (lambda: rover.sensor_default_params(force_noise_std=-0.1), "rover_sensors.force_noise_std"),
+        (lambda: pdw.ikc_default_params(wheel_radius=0.0), "ikc.wheel_radius"),
+        (lambda: pdw.ikc_default_params(turn_start=5.0, turn_end=1.0), "ikc.turn_end"),
+        (lambda: pdw.vfc_default_params(drawbar_pull={"b0": -1.0}), "vfc.drawbar_pull: adrc.b0"),
+        (lambda: pdw.vfc_default_params(steer_feedforward=-1.0), "vfc.steer_feedforward"),
+        (lambda: pdw.vfc_default_params(nlsef_gains="mine"), "vfc.nlsef_gains"),
+        (lambda: pdw.vfc_default_params(command={"speed": 50.0}), "ikc.speed"),
+    ],
+)
+def test_bad_parameters_raise_parameter_error_naming_the_field(build, field):
+    with pytest.raises(ParameterError, match=field.replace("(", r"\(").replace(")", r"\)")):
+        build()
+
+
+def test_the_papers_adrc_set_is_selectable():
+    params = pdw.vfc_default_params(
+        F64, eso_gains_kind="paper", nlsef_form="as_printed", order=2, eso_bandwidth=None, nlsef_gains="paper"
+    )
+    assert int(params.drawbar_pull.order) == 2 and int(params.lateral_force.nlsef_form) == 0
+    np.testing.assert_allclose(float(params.drawbar_pull.beta3), 1.0 / (32 * 0.01**3))
+    np.testing.assert_allclose([float(params.drawbar_pull.kp), float(params.lateral_force.kd)], [0.30, 0.20])
+    assert float(params.drawbar_pull.b0) == pdw.DRAWBAR_PULL_B0  # this plant's input gain kept
+    default = pdw.vfc_default_params(F64)
+    assert int(default.drawbar_pull.order) == 1 and int(default.drawbar_pull.nlsef_form) == 1  # order 1, "pid"
+    assert max(abs(np.asarray(adrc.eso_error_eigenvalues(default.lateral_force)))) < 1.0  # a stable ESO
