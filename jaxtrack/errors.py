@@ -27,9 +27,14 @@ def check_ranges(params, ranges: dict, prefix: str) -> None:
     import numpy as np
 
     for name, (low, high) in ranges.items():
-        value = np.asarray(getattr(params, name), dtype=np.float64)
+        leaf = np.asarray(getattr(params, name))
+        value = leaf.astype(np.float64)
         if not np.all(np.isfinite(value)):
             raise ParameterError(f"{prefix}.{name}: must be finite, got {value.ravel()[:4].tolist()}")
+        # The bounds are rounded to the leaf's own precision first: a float32 leaf holding a bound (1e-12 becomes
+        # 9.99999998e-13) is inside the range it was set to.
+        if np.issubdtype(leaf.dtype, np.floating):
+            low, high = float(leaf.dtype.type(low)), float(leaf.dtype.type(high))
         if np.any(value < low) or np.any(value > high):
             bad = value[(value < low) | (value > high)].ravel()[0]
             raise ParameterError(f"{prefix}.{name}: {bad:g} is outside the allowed range [{low:g}, {high:g}]")
