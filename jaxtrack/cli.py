@@ -17,6 +17,10 @@ EPILOG = """examples:
   jaxtrack config experiments/sand_drive.toml --set controller.kp=3     (print the resolved config)
   jaxtrack config --schema                                              (every key with unit and range)
   jaxtrack train-tvnn experiments/tvnn_training.toml                    (re-create experiments/tvnn)
+  jaxtrack tune experiments/tune_circle.toml --out runs/tune_circle     (gradient tuning of gains)
+  jaxtrack train-tvnn experiments/tvnn_end_to_end.toml --end-to-end     (fine-tune the TVNN in the loop)
+  jaxtrack sweep experiments/sweep_circle.toml --out runs/sweep --set sweep.rollouts=256   (Monte-Carlo sweep)
+  jaxtrack replay runs/sweep 17 --out runs/rollout_17                     (one rollout of a sweep, alone)
   jaxtrack bench --quick
   jaxtrack wheel --soil lete_sand --load 80 --slips 0,0.1,0.2,0.4 --json   (single wheel on soil)
 """
@@ -73,6 +77,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train.add_argument("config", metavar="CONFIG", help="training TOML (see experiments/tvnn_training.toml)")
     train.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[], help="override a value")
+    train.add_argument("--end-to-end", action="store_true",
+                       help="fine-tune a supervised TVNN through the closed loop (CONFIG like "
+                       "experiments/tvnn_end_to_end.toml; training/tvnn_end_to_end.py)")
+    train.add_argument("--out", metavar="DIR", help="with --end-to-end: log, checkpoints and tune.json (default: "
+                       "runs/<config name>)")
+    train.add_argument("--resume", action="store_true", help="with --end-to-end: continue from DIR's checkpoints")
+
+    tune = commands.add_parser(
+        "tune",
+        help="tune controller gains by gradient descent through batches of closed-loop rollouts",
+        description="Optimise the gains named in CONFIG (e.g. experiments/tune_circle.toml) with Adam on a weighted "
+        "tracking/effort objective differentiated through randomised closed-loop rollouts; write DIR/tune.json "
+        "(held-out metrics before/after), DIR/tuned.toml (the gains as a config fragment), DIR/log.jsonl and "
+        "DIR/checkpoints/ (training/tune.py documents the config).",
+    )
+    tune.add_argument("config", metavar="CONFIG", help="tune TOML (see experiments/tune_circle.toml)")
+    tune.add_argument("--out", metavar="DIR", required=True, help="output directory (created if missing)")
+    tune.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[], help="override a value")
+    tune.add_argument("--resume", action="store_true", help="continue from the newest intact checkpoint in DIR")
 
     bench = commands.add_parser(
         "bench",
@@ -94,6 +117,28 @@ def build_parser() -> argparse.ArgumentParser:
     from jaxtrack import wheel_cli
 
     wheel_cli.add_arguments(wheel)
+
+    from jaxtrack import sweep as sweep_module
+
+    sweep = commands.add_parser(
+        "sweep",
+        help="Monte-Carlo / grid sweep of one experiment variant, chunked over devices and processes",
+        description="Run the rollouts of CONFIG (a sweep TOML: distributions over config values, see\n"
+        "experiments/sweep_circle.toml and jaxtrack/sweep.py) in chunks over all local devices (and processes,\n"
+        "with --coordinator); write DIR/table.npz, DIR/table.csv, DIR/summary.json, DIR/sweep.toml, chunk files\n"
+        "and figures.",
+        epilog=sweep_module.SWEEP_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sweep_module.add_arguments(sweep)
+    replay = commands.add_parser(
+        "replay",
+        help="rerun one rollout of a sweep alone, with its trajectories, figures and metrics.json",
+        description="Rebuild rollout INDEX of the sweep in SWEEP_DIR (same key, same sampled values) and write "
+        "DIR/metrics.json (the form of jaxtrack run), DIR/config.toml, DIR/trajectories.npz and figures; its metrics "
+        "equal row INDEX of SWEEP_DIR/table.npz.",
+    )
+    sweep_module.add_replay_arguments(replay)
     return parser
 
 
@@ -131,10 +176,26 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "config":
             return _config(args)
         if args.command == "train-tvnn":
+            if args.end_to_end:
+                from training import tvnn_end_to_end
+
+                tvnn_end_to_end.run(args.config, args.out, args.set, resume=args.resume)
+                return 0
+            if args.out or args.resume:
+                raise JaxtrackError("train-tvnn: --out and --resume apply to --end-to-end only")
             from training import train_tvnn
 
             train_tvnn.run(args.config, args.set)
             return 0
+        if args.command == "tune":
+            from training import tune
+
+            tune.run(args.config, args.out, args.set, resume=args.resume)
+            return 0
+        if args.command in ("sweep", "replay"):
+            from jaxtrack import sweep as sweep_module
+
+            return sweep_module.run_cli(args) if args.command == "sweep" else sweep_module.replay_cli(args)
         if args.command == "wheel":
             from jaxtrack import wheel_cli
 

@@ -1,0 +1,342 @@
+"""``jaxtrack sweep`` / ``jaxtrack replay``: results independent of chunk size, device count and process count
+(bitwise), replay reproduces a table row, resume recomputes only missing chunks, divergence is counted and kept out
+of the statistics, bad input gives one-line errors with exit code 2.
+
+The sweeps are small (24 rollouts of a 0.6 s sand drive, blocks of 4) and run as CLI subprocesses without
+float64, as a user runs them; they share a persistent XLA compilation cache so that the block executable is
+compiled once per (device, device count).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxtrack import cli
+from jaxtrack import sweep as sweep_lib
+
+REPO = Path(__file__).resolve().parent.parent
+SAND_DRIVE = REPO / "experiments" / "sand_drive.toml"
+ROLLOUTS = 24
+
+SWEEP_TOML = f"""
+[sweep]
+experiment = {json.dumps(str(SAND_DRIVE))}
+variant = "loose_sand"
+rollouts = {ROLLOUTS}
+chunk_size = 8
+batch = 4
+seed = 3
+metrics = ["slip_ratio_mean_abs", "distance_travelled", "odometry_error_final", "speed_rmse"]
+experiment_overrides = ["experiment.duration=0.6"]
+figures = false
+
+[parameters."terrain.surface"]
+distribution = "choice"
+values = ["loose_sand", "carpet"]
+
+[parameters."terrain.friction"]
+distribution = "uniform"
+low = 0.3
+high = 0.9
+
+[parameters."vehicle.mass"]
+distribution = "normal"
+mean = 5.3
+std = 0.5
+low = 4.5
+high = 6.0
+"""
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sweep")
+    (root / "sweep.toml").write_text(SWEEP_TOML)
+    return root
+
+
+def _env(devices: int, cache: Path) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_ENABLE_X64")}
+    env.update(JAXTRACK_HOST_DEVICES=str(devices), JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(cache),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    return env
+
+
+def _jaxtrack(args, workspace: Path, devices: int = 1, check: bool = True, wait: bool = True):
+    command = [sys.executable, "-m", "jaxtrack", *map(str, args)]
+    process = subprocess.Popen(command, env=_env(devices, workspace / "xla_cache"), stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, cwd=workspace)
+    if not wait:
+        return process
+    stdout, stderr = process.communicate(timeout=600)
+    if check and process.returncode != 0:
+        raise AssertionError(f"{' '.join(command)} exited {process.returncode}:\n{stdout}\n{stderr}")
+    return process.returncode, stdout, stderr
+
+
+def _table(directory: Path) -> dict:
+    with np.load(directory / "table.npz") as data:
+        return {name: data[name] for name in data.files}
+
+
+def _assert_tables_equal(a: dict, b: dict) -> None:
+    assert list(a) == list(b)
+    for name in a:
+        assert np.array_equal(a[name], b[name], equal_nan=a[name].dtype.kind == "f"), name
+
+
+@pytest.fixture(scope="module")
+def reference(workspace):
+    """One process, one device, chunks of 4."""
+    out = workspace / "one_device"
+    _jaxtrack(["sweep", workspace / "sweep.toml", "--out", out, "--chunk-size", 4], workspace, devices=1)
+    return out
+
+
+def test_table_columns_and_summary(reference):
+    table = _table(reference)
+    assert list(table) == ["index", "terrain.surface", "terrain.friction", "vehicle.mass", "slip_ratio_mean_abs",
+                           "distance_travelled", "odometry_error_final", "speed_rmse", "diverged"]
+    assert np.array_equal(table["index"], np.arange(ROLLOUTS))
+    assert set(table["terrain.surface"].tolist()) == {"loose_sand", "carpet"}
+    assert np.all((table["terrain.friction"] >= 0.3) & (table["terrain.friction"] <= 0.9))
+    assert np.all((table["vehicle.mass"] >= 4.5) & (table["vehicle.mass"] <= 6.0))
+    # Per-rollout values are a pure function of (seed, index): the library's sampler gives the same column.
+    cfg = sweep_lib.load(reference / "sweep.toml")
+    values = sweep_lib.sample(cfg, np.arange(ROLLOUTS)[::-1])
+    assert np.array_equal(values["terrain.friction"][::-1], table["terrain.friction"])
+    assert np.array_equal(values["terrain.surface"][::-1], table["terrain.surface"])
+    summary = json.loads((reference / "summary.json").read_text())
+    entry = summary["loose_sand"]
+    assert entry["failure_rate"] == 0.0 and entry["rollouts"] == ROLLOUTS
+    slip = table["slip_ratio_mean_abs"]
+    stats = entry["metrics"]["slip_ratio_mean_abs"]
+    assert stats["mean"] == pytest.approx(np.mean(slip), rel=1e-12)
+    assert stats["q95"] == pytest.approx(np.quantile(slip, 0.95), rel=1e-12)
+    # Rollouts really differ: the swept friction changes the slip.
+    assert np.std(slip) > 1e-3
+    header = (reference / "table.csv").read_text().splitlines()[0]
+    assert header.split(",") == list(table)
+    assert "sha256 = " in (reference / "sweep.toml").read_text()
+
+
+@pytest.fixture(scope="module")
+def concurrent_runs(workspace, reference):
+    """The same sweep on two devices with chunks of 8, and as two one-device processes (jax.distributed on
+    localhost), started together so that one's compilation overlaps the other's start-up."""
+    with socket.socket() as probe:
+        probe.bind(("localhost", 0))
+        port = probe.getsockname()[1]
+    distributed = ["sweep", workspace / "sweep.toml", "--out", workspace / "two_processes", "--coordinator",
+                   f"localhost:{port}", "--num-processes", 2]
+    processes = {
+        "two_devices": _jaxtrack(["sweep", workspace / "sweep.toml", "--out", workspace / "two_devices",
+                                  "--chunk-size", 8], workspace, devices=2, wait=False),
+        **{f"process_{i}": _jaxtrack([*distributed, "--process-id", i], workspace, devices=1, wait=False)
+           for i in (0, 1)},
+    }
+    outputs = {name: p.communicate(timeout=600) for name, p in processes.items()}
+    for name, process in processes.items():
+        assert process.returncode == 0, f"{name}:\n" + "\n".join(outputs[name])
+    return outputs
+
+
+def test_chunk_size_and_device_count_change_nothing(workspace, reference, concurrent_runs):
+    out = workspace / "two_devices"
+    assert "on 2 device(s)" in concurrent_runs["two_devices"][0]
+    assert len(list((out / "chunks").glob("chunk_*.npz"))) == 3
+    assert len(list((reference / "chunks").glob("chunk_*.npz"))) == 6
+    _assert_tables_equal(_table(reference), _table(out))
+
+
+def test_two_processes_give_the_same_table(workspace, reference, concurrent_runs):
+    out = workspace / "two_processes"
+    assert "process 1/2" in concurrent_runs["process_1"][0]
+    ran = [json.loads((out / "chunks" / f"process_{i:03d}.json").read_text())["chunks_run"] for i in (0, 1)]
+    assert ran == [[0, 2], [1]]
+    _assert_tables_equal(_table(reference), _table(out))
+
+
+def test_replay_reproduces_its_row(workspace, reference):
+    index = 13
+    out = workspace / "replay"
+    _jaxtrack(["replay", reference, index, "--out", out, "--no-figures"], workspace, devices=1)
+    document = json.loads((out / "metrics.json").read_text())
+    assert {"experiment", "config_sha256", "jax_version", "runs"} <= set(document)
+    metrics = document["runs"]["loose_sand"]
+    table = _table(reference)
+    for name in ("slip_ratio_mean_abs", "distance_travelled", "odometry_error_final", "speed_rmse"):
+        assert metrics[name] == pytest.approx(table[name][index], rel=1e-6)
+        assert metrics[name] == table[name][index], f"{name}: replay is not bitwise equal to the table"
+    assert document["sweep"]["parameters"]["terrain.friction"] == table["terrain.friction"][index]
+    assert document["sweep"]["params_max_relative_difference_to_direct_build"] < 1e-6
+    with np.load(out / "trajectories.npz") as trajectories:
+        assert trajectories["loose_sand/pose"].shape == (200, 3)
+    assert "[variants.loose_sand]" in (out / "config.toml").read_text()
+
+
+def test_resume_recomputes_only_missing_chunks(workspace, reference):
+    out = workspace / "resumed"
+    shutil.copytree(reference, out)
+    (out / "chunks" / "chunk_00002.npz").unlink()
+    (out / "table.npz").unlink()
+    kept = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("chunk_*.npz")}
+    _jaxtrack(["sweep", workspace / "sweep.toml", "--out", out, "--chunk-size", 4, "--resume"], workspace)
+    assert json.loads((out / "chunks" / "process_000.json").read_text())["chunks_run"] == [2]
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "chunks").glob("chunk_*.npz") if p.name in kept} == kept
+    _assert_tables_equal(_table(reference), _table(out))
+
+
+def test_resume_refuses_another_sweep(workspace, reference, capsys):
+    common = ["sweep", str(workspace / "sweep.toml"), "--out", str(reference), "--chunk-size", "4"]
+    # A different config is refused, naming what differs.
+    assert cli.main([*common, "--resume", "--set", "parameters.terrain.friction.high=0.8"]) == 2
+    message = capsys.readouterr().err.strip()
+    assert len(message.splitlines()) == 1 and "differs in parameters.terrain.friction.high" in message
+    # Without --resume an existing sweep directory is not overwritten.
+    assert cli.main(common) == 2
+    assert "--resume" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "edit, named",
+    [
+        (("terrain.friction", "terrain.frictio"), "terrain.frictio"),
+        (("low = 0.3\nhigh = 0.9", "low = 0.9\nhigh = 0.3"), "parameters.terrain.friction"),
+        (("rollouts = 24", "rollouts = -5"), "sweep.rollouts"),
+        (("distribution = \"uniform\"", "distribution = \"uniformish\""), "parameters.terrain.friction.distribution"),
+        (("metrics = [\"slip_ratio_mean_abs\"", "metrics = [\"slip\""), "sweep.metrics"),
+        (("std = 0.5", "std = 0.5\nscale = 2"), "parameters.vehicle.mass.scale"),
+    ],
+)
+def test_bad_input_is_one_line_naming_it(tmp_path, capsys, edit, named):
+    path = tmp_path / "bad.toml"
+    path.write_text(SWEEP_TOML.replace(*edit))
+    assert cli.main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 2
+    message = capsys.readouterr().err.strip()
+    assert len(message.splitlines()) == 1 and message.startswith("jaxtrack: error:")
+    assert named in message
+
+
+def test_bad_overrides(tmp_path, capsys):
+    path = tmp_path / "sweep.toml"
+    path.write_text(SWEEP_TOML)
+    for override, named in (("sweep.rollouts=0", "sweep.rollouts"), ("sweep.chunk_size=6", "sweep.chunk_size"),
+                            ("sweep.rolouts=3", "sweep.rolouts")):
+        assert cli.main(["sweep", str(path), "--out", str(tmp_path / "out"), "--set", override]) == 2
+        message = capsys.readouterr().err.strip()
+        assert len(message.splitlines()) == 1 and named in message
+
+
+def test_parameter_map_identity_and_affine_leaves():
+    """vehicle.mass enters the mass leaves as itself and the default yaw inertia m (L² + W²)/12 affinely; a swept
+    key that changes the number of steps is refused."""
+    cfg = sweep_lib.resolve({"sweep": {"experiment": str(SAND_DRIVE), "rollouts": 4, "batch": 4, "chunk_size": 4},
+                             "parameters": {"vehicle.mass": {"distribution": "uniform", "low": 4.0, "high": 6.0}}},
+                            ["experiment.duration=0.1"])
+    sw = sweep_lib.Sweep(cfg, log=lambda *_: None)
+    import jax
+
+    from jaxtrack import experiment
+
+    described = " ".join(sw.map.describe()["vehicle.mass"])
+    assert "params.plant.mass (identity)" in described and "params.plant.yaw_inertia (affine)" in described
+    leaves, _ = sw.block_inputs(np.arange(4))
+    for lane in range(4):
+        direct = experiment.build_variant(sw.rollout_resolved(lane), sw.config_dir)
+        for want, got in zip(jax.tree.leaves((direct.params, direct.initial_state)), leaves):
+            np.testing.assert_allclose(got[lane], np.asarray(want), rtol=1e-6)
+        assert leaves[sw.map.names.index("params.plant.mass")][lane] == np.float32(sw.values["vehicle.mass"][lane])
+    bad = sweep_lib.resolve({"sweep": {"experiment": str(SAND_DRIVE), "rollouts": 4, "batch": 4, "chunk_size": 4},
+                             "parameters": {"experiment.duration": {"distribution": "uniform", "low": 0.1,
+                                                                    "high": 0.2}}})
+    with pytest.raises(sweep_lib.ConfigError, match="parameters.experiment.duration"):
+        sweep_lib.Sweep(bad, log=lambda *_: None)
+
+
+# NaN injected into the last body velocity of every rollout with μ > 0.7, between the device and the table: the
+# sweep's own divergence check must flag exactly those (the executable is the reference's, from the cache).
+NAN_DRIVER = """
+import sys
+import jax
+import numpy as np
+from jaxtrack import cli, sweep
+
+original = sweep.Sweep.dispatch
+
+
+def dispatch(self, indices, device):
+    records = jax.device_get(original(self, indices, device))
+    lanes = self.block_inputs(indices)[1].astype(np.int64)
+    velocity = np.array(records.plant.body_velocity)
+    velocity[self.values["terrain.friction"][lanes] > 0.7, -1] = np.nan
+    return records._replace(plant=records.plant._replace(body_velocity=velocity))
+
+
+sweep.Sweep.dispatch = dispatch
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+def test_divergent_rollouts_are_flagged_counted_and_kept_out_of_stats(workspace, reference):
+    out = workspace / "diverging"
+    driver = workspace / "nan_driver.py"
+    driver.write_text(NAN_DRIVER)
+    process = subprocess.run([sys.executable, str(driver), "sweep", str(workspace / "sweep.toml"), "--out", str(out),
+                              "--chunk-size", "4", "--set", "sweep.figures=true"], env=_env(1, workspace / "xla_cache"),
+                             capture_output=True, text=True, timeout=600)
+    assert process.returncode == 0, process.stdout + process.stderr
+    table, clean = _table(out), _table(reference)
+    blown = table["terrain.friction"] > 0.7
+    assert blown.any() and not blown.all()
+    assert np.array_equal(table["diverged"], blown)
+    metrics = ["slip_ratio_mean_abs", "distance_travelled", "odometry_error_final", "speed_rmse"]
+    for name in metrics:
+        assert np.all(np.isnan(table[name][blown]))
+        assert np.array_equal(table[name][~blown], clean[name][~blown])
+    entry = json.loads((out / "summary.json").read_text())["loose_sand"]
+    assert entry["failure_rate"] == pytest.approx(blown.mean()) and entry["diverged"] == blown.sum()
+    for name in metrics:
+        stats = entry["metrics"][name]
+        assert stats["count"] == (~blown).sum()
+        assert stats["mean"] == pytest.approx(np.mean(clean[name][~blown]), rel=1e-12)
+        assert stats["q50"] == pytest.approx(np.median(clean[name][~blown]), rel=1e-12)
+    assert "failure rate" in process.stdout
+    assert {"histograms.png", "vs_terrain.friction.png", "vs_vehicle.mass.png"} <= {p.name for p in out.iterdir()}
+
+
+def test_grid_is_a_full_factorial_and_rollouts_default_to_its_size(tmp_path):
+    cfg = sweep_lib.resolve({"sweep": {"experiment": str(SAND_DRIVE), "batch": 1, "chunk_size": 4},
+                             "parameters": {"terrain.friction": {"distribution": "grid", "low": 0.3, "high": 0.9,
+                                                                 "num": 3},
+                                            "terrain.shear_modulus": {"distribution": "grid", "low": 0.005,
+                                                                      "high": 0.03, "num": 4}}})
+    assert cfg.sweep["rollouts"] == 12
+    values = sweep_lib.sample(cfg, np.arange(12))
+    points = set(zip(values["terrain.friction"].tolist(), values["terrain.shear_modulus"].tolist()))
+    assert len(points) == 12
+    assert values["terrain.shear_modulus"][:4].tolist() == pytest.approx([0.005, 0.005 + 0.025 / 3,
+                                                                           0.005 + 0.05 / 3, 0.03])
+    # Rollout i takes grid point i mod 12: more rollouts repeat the grid (with new keys).
+    more = sweep_lib.resolve({"sweep": {**cfg.sweep, "rollouts": 24}, "parameters": cfg.parameters})
+    repeated = sweep_lib.sample(more, np.arange(24))
+    assert np.array_equal(repeated["terrain.friction"][12:], values["terrain.friction"])
+    # The heat map, scatter plots and histograms of a grid sweep with diverged rollouts.
+    from jaxtrack import sweep_plots
+
+    rng = np.random.default_rng(0)
+    table = {"index": np.arange(12), **values, "slip": rng.uniform(size=12), "diverged": np.arange(12) % 5 == 0}
+    table["slip"][table["diverged"]] = np.nan
+    paths = sweep_plots.sweep_figures(table, cfg.parameters, ["slip"], tmp_path)
+    assert {p.name for p in paths} == {"histograms.png", "vs_terrain.friction.png", "vs_terrain.shear_modulus.png",
+                                       "heatmap.png"}
+    assert all(p.stat().st_size > 0 for p in paths)
