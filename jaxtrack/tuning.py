@@ -1,0 +1,501 @@
+"""Gradient tuning through the closed loop: which parameters, how they are constrained, how a randomised batch is
+drawn, the objective, and one pure, jitted optimiser step.
+
+The pieces (all static configuration is hashable, so that :func:`train_step` compiles once per problem):
+
+* :class:`LoopKind`: how the tuner talks to one family of loops (``controller.kind`` of the experiment): which
+  parameters may be tuned, which plant leaves a terrain distribution may draw, the per-rollout loss terms, the
+  metrics and divergence test of a finished rollout. :data:`LOOP_KINDS` holds the tracked position loop
+  (``"position"``); a second family (the rover) plugs in with :func:`register`.
+* Parameterisations: :class:`Gains` (named gains, each positive by a log-reparametrisation v = exp(z), or inside a
+  box constraint by a scaled sigmoid v = lo + (hi − lo) σ(z); a lower bound alone gives v = lo + exp(z), an upper
+  bound alone v = hi σ(z) ∈ (0, hi)) and :class:`NetworkWeights` (the TVNN's weights, unconstrained). Both map an
+  unconstrained pytree ``raw`` into the loop's :class:`~jaxtrack.engine.LoopParams`.
+* :class:`Distribution`: per-rollout uniform draws of plant leaves (terrain), of the initial forward speed and of
+  a scale on every sensor noise and bias standard deviation; every rollout gets its own PRNG key (sensor noise).
+* :class:`Objective`: per rollout J_b = w_track ē_b + w_effort τ²_b + w_vel e_v,b² (mean positioning error [m],
+  mean squared torque [N² m²], mean squared TVNN velocity error [m²/s²] over the horizon), and over the batch
+  J = mean_b J_b + w_cvar CVaR_α(J), CVaR_α the mean of the worst ⌈α B⌉ rollouts (α = 0: off).
+* :func:`objective_and_gradient`: J and dJ/draw through :func:`jaxtrack.engine.rollout` (``lax.scan`` with the
+  loop step under ``jax.checkpoint``) vmapped over the batch, in reverse mode (``jax.value_and_grad``) or forward
+  mode (``jax.jacfwd``: one JVP per raw parameter, cheaper in memory and for a handful of gains).
+* :func:`train_step`: one step of optax Adam after ``clip_by_global_norm`` with a constant or cosine schedule,
+  wrapped in ``optax.apply_if_finite`` (a non-finite loss or gradient skips the update instead of poisoning the
+  parameters). It is a pure function of :class:`TrainState`, so a resumed run repeats an uninterrupted one exactly.
+
+Gradient treatment of the encoder floor (``encoder_floor``): "exact" differentiates the loop as written (the
+quantised encoder angle has derivative 0, so gradients do not see the encoder channel: motor velocities, DOBs,
+TVNN input); "straight_through" keeps every forward value bitwise but gives the reading the derivative of the true
+sprocket angle (:func:`jaxtrack.surrogates.straight_through`, via the :class:`StraightThroughEncoders` sensor
+wrapper). The exact derivative is that of a piecewise-constant-in-the-encoder function: on a 0.5 s circle it
+matches central differences of relative step 1e-8 (``tests/test_tune.py``), but a step of 1e-5 already crosses
+encoder levels, and over seconds it is useless as a descent direction. Measured on the circle over 3 s (1,000
+control steps, float64, batch 2, d/ds of the objective with K_pp and K_fi scaled by s = 0.3): exact 15.5 and −2.2;
+central differences with steps 1e-8, 1e-5, 1e-3, 3e-2: (6.4, 3.5), (0.13, 0.30), (−0.055, −0.003), (−0.043,
+−0.0002); straight-through (−0.0434, −0.0003), the large-step (averaged) slope. The other
+non-smooth points of the loop are listed in ``training/tune.py``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxtrack import engine
+from jaxtrack.surrogates import straight_through
+
+# ----------------------------------------------------------------------------------------------------------------
+# Paths into LoopParams
+
+
+def get_path(tree, path: tuple[str, ...]):
+    """The sub-tree of ``tree`` (NamedTuples and dicts) at ``path`` (field or key names)."""
+    for name in path:
+        tree = getattr(tree, name) if hasattr(tree, "_fields") else tree[name]
+    return tree
+
+
+def set_path(tree, path: tuple[str, ...], value):
+    """``tree`` with the sub-tree at ``path`` replaced by ``value`` (NamedTuples via ``_replace``, dicts copied)."""
+    if not path:
+        return value
+    head, rest = path[0], path[1:]
+    if hasattr(tree, "_fields"):
+        return tree._replace(**{head: set_path(getattr(tree, head), rest, value)})
+    return {**tree, head: set_path(tree[head], rest, value)}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Loop kinds
+
+
+class RolloutTerms(NamedTuple):
+    """Per-rollout loss terms over the horizon: tracking [m] (mean positioning error), effort [N² m²] (mean squared
+    control), velocity [m²/s²] (mean squared velocity-estimate error; 0 where a loop has no estimator)."""
+
+    tracking: jax.Array
+    effort: jax.Array
+    velocity: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopKind:
+    """How the tuner talks to one family of closed loops (all fields static; functions are module-level).
+
+    Attributes:
+      name: the experiments' ``controller.kind``.
+      tunable: (config key, path in LoopParams, size) of every parameter that may be tuned; size 0 marks a pytree
+        (network weights, tuned by :class:`NetworkWeights`), 1 a scalar, n > 1 a vector whose components may be
+        picked as ``key[i]`` or ``key[i,j]``.
+      terrain_fields: plant-parameter fields a :class:`Distribution` may draw (uniform ranges).
+      terrain_ranges: allowed (low, high) of each of them.
+      noise_fields: sensor-parameter fields scaled by the noise scale.
+      rollout_terms: (Record of one rollout) -> :class:`RolloutTerms`.
+      with_initial_speed: (plant state, forward speed ()) -> plant state moving at that speed.
+      with_gradient_treatment: (ClosedLoop, encoder_floor) -> ClosedLoop with the sensors' treatment applied.
+      metrics: (records, index, resolved variant, diverged) -> metrics dict of one rollout (``metrics.json`` form).
+      diverged: (records.plant batched (B, N, ...)) -> (B,) bool.
+    """
+
+    name: str
+    tunable: tuple[tuple[str, tuple[str, ...], int], ...]
+    terrain_fields: tuple[str, ...]
+    terrain_ranges: tuple[tuple[float, float], ...]
+    noise_fields: tuple[str, ...]
+    rollout_terms: Callable
+    with_initial_speed: Callable
+    with_gradient_treatment: Callable
+    metrics: Callable
+    diverged: Callable
+
+    def tunable_keys(self) -> tuple[str, ...]:
+        return tuple(key for key, _, _ in self.tunable)
+
+    def lookup(self, key: str):
+        for entry in self.tunable:
+            if entry[0] == key:
+                return entry
+        return None
+
+
+LOOP_KINDS: dict[str, LoopKind] = {}
+
+
+def register(kind: LoopKind) -> LoopKind:
+    """Make a loop family tunable (keyed by its ``controller.kind``)."""
+    LOOP_KINDS[kind.name] = kind
+    return kind
+
+
+@dataclasses.dataclass(frozen=True)
+class StraightThroughEncoders:
+    """Sensor wrapper: the inner sensors' encoder reading, with the derivative of the true sprocket angle.
+
+    The forward value is the inner sensors' quantised angle, bitwise; only the tangent changes
+    (:func:`jaxtrack.surrogates.straight_through`). Works for sensors whose measurement has ``encoder_angle`` and
+    whose plant state has ``sprocket_angle`` (the tracked vehicle's).
+    """
+
+    inner: Any
+
+    def init(self, params, plant_state, key):
+        return self.inner.init(params, plant_state, key)
+
+    def step(self, params, state, plant_state, plant_output, time, key):
+        state, measurement = self.inner.step(params, state, plant_state, plant_output, time, key)
+        encoder = straight_through(measurement.encoder_angle, plant_state.sprocket_angle)
+        return state, measurement._replace(encoder_angle=encoder)
+
+
+def _position_terms(record) -> RolloutTerms:
+    error = record.plant.pose[:, :2] - record.info.command[:, :2]
+    # sqrt(|e|² + ε²) with ε = 1 µm: the positioning error of the metrics, with a finite gradient at e = 0.
+    tracking = jnp.mean(jnp.sqrt(jnp.sum(error**2, axis=-1) + 1e-12))
+    effort = jnp.mean(jnp.sum(record.control**2, axis=-1))
+    velocity = jnp.mean((record.info.network_velocity - record.plant.body_velocity[:, 0]) ** 2)
+    return RolloutTerms(tracking, effort, velocity)
+
+
+def _tracked_initial_speed(plant_state, speed):
+    velocity = plant_state.body_velocity.at[0].set(speed)
+    return plant_state._replace(body_velocity=velocity, crawler_speed=jnp.stack([speed, speed]))
+
+
+def _tracked_gradient_treatment(loop: engine.ClosedLoop, encoder_floor: str) -> engine.ClosedLoop:
+    if encoder_floor == "exact":
+        return loop
+    if encoder_floor == "straight_through":
+        return dataclasses.replace(loop, sensors=StraightThroughEncoders(loop.sensors))
+    raise ValueError(f"encoder_floor {encoder_floor!r}: allowed exact, straight_through")
+
+
+def _position_metrics(records, index, resolved, is_diverged):
+    from jaxtrack import experiment
+
+    return experiment.position_metrics(records, index, resolved, is_diverged)
+
+
+def _tracked_diverged(plant_records):
+    from jaxtrack import experiment
+
+    return experiment.diverged(plant_records)
+
+
+_POSITION_GAINS = (
+    ("position_p", 3), ("position_d", 3), ("force_p", 1), ("force_i", 1), ("dob_cutoff", 1), ("dfob_cutoff", 1),
+    ("wob_cutoff", 1), ("velocity_filter_cutoff", 1), ("velocity_fusion_cutoff", 1), ("vtvc_gain", 1),
+    ("velocity_p", 1), ("vtvc_limit", 1), ("vtvc_speed_floor", 1), ("turning_rate_floor", 1), ("traction_limit", 1),
+    ("yaw_inertia", 1),
+)
+
+POSITION = register(
+    LoopKind(
+        name="position",
+        tunable=tuple((f"controller.{name}", ("controller", name), size) for name, size in _POSITION_GAINS)
+        + (("controller.network", ("controller", "network", "network"), 0),),
+        terrain_fields=("friction", "shear_modulus", "lateral_friction", "rolling_resistance"),
+        terrain_ranges=((0.0, 3.0), (1e-5, 1.0), (0.0, 3.0), (0.0, 1.0)),
+        noise_fields=("gyro_noise_std", "gyro_bias_std", "accel_noise_std", "accel_bias_std", "camera_noise_std"),
+        rollout_terms=_position_terms,
+        with_initial_speed=_tracked_initial_speed,
+        with_gradient_treatment=_tracked_gradient_treatment,
+        metrics=_position_metrics,
+        diverged=_tracked_diverged,
+    )
+)
+
+# ----------------------------------------------------------------------------------------------------------------
+# Parameterisations
+
+TRANSFORMS = ("log", "box", "lower", "upper")
+
+
+class GainSpec(NamedTuple):
+    """One tuned gain (or a slice of a vector gain).
+
+    Fields: name as written in the tune config (``controller.position_p[0,1]``); key (``controller.position_p``);
+    path in LoopParams; indices (tuple of ints, or None for the whole leaf); transform (:data:`TRANSFORMS`); low,
+    high: the constraint's bounds (None where absent); start: start values (tuple, one per component).
+    """
+
+    name: str
+    key: str
+    path: tuple[str, ...]
+    indices: tuple[int, ...] | None
+    transform: str
+    low: float | None
+    high: float | None
+    start: tuple[float, ...]
+
+
+def constrain(spec: GainSpec, raw):
+    """Gain value(s) from the unconstrained ``raw`` (module docstring)."""
+    if spec.transform == "log":
+        return jnp.exp(raw)
+    if spec.transform == "box":
+        return spec.low + (spec.high - spec.low) * jax.nn.sigmoid(raw)
+    if spec.transform == "lower":
+        return spec.low + jnp.exp(raw)
+    return spec.high * jax.nn.sigmoid(raw)
+
+
+def unconstrain(spec: GainSpec, value) -> np.ndarray:
+    """Inverse of :func:`constrain` (NumPy float64; ``value`` strictly inside the constraint)."""
+    value = np.asarray(value, np.float64)
+    if spec.transform == "log":
+        return np.log(value)
+    if spec.transform == "box":
+        fraction = (value - spec.low) / (spec.high - spec.low)
+        return np.log(fraction) - np.log1p(-fraction)
+    if spec.transform == "lower":
+        return np.log(value - spec.low)
+    fraction = value / spec.high
+    return np.log(fraction) - np.log1p(-fraction)
+
+
+@dataclasses.dataclass(frozen=True)
+class Gains:
+    """Named gains, each constrained by its transform; ``raw`` is ``{name: (k,) or () array}``."""
+
+    specs: tuple[GainSpec, ...]
+
+    def initial_raw(self, loop_params, dtype) -> dict:
+        del loop_params
+        raw = {}
+        for spec in self.specs:
+            value = unconstrain(spec, spec.start)
+            raw[spec.name] = jnp.asarray(value if spec.indices is not None or len(spec.start) > 1 else value[0], dtype)
+        return raw
+
+    def apply(self, loop_params, raw):
+        for spec in self.specs:
+            current = get_path(loop_params, spec.path)
+            value = constrain(spec, raw[spec.name]).astype(current.dtype)
+            if spec.indices is None:
+                new = jnp.broadcast_to(value, current.shape)
+            else:
+                new = current.at[jnp.asarray(spec.indices)].set(value)
+            loop_params = set_path(loop_params, spec.path, new)
+        return loop_params
+
+    def values(self, raw) -> dict:
+        """{name: float or list of floats} of the constrained gains (for logs and outputs)."""
+        out = {}
+        for spec in self.specs:
+            value = np.asarray(constrain(spec, raw[spec.name]), np.float64)
+            out[spec.name] = value.tolist()
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkWeights:
+    """The TVNN's flax weights inside the controller params, unconstrained (``raw`` is the flax param dict)."""
+
+    path: tuple[str, ...] = ("controller", "network", "network")
+
+    def initial_raw(self, loop_params, dtype):
+        return jax.tree.map(lambda x: jnp.asarray(x, dtype), get_path(loop_params, self.path))
+
+    def apply(self, loop_params, raw):
+        return set_path(loop_params, self.path, raw)
+
+    def values(self, raw) -> dict:
+        leaves = jax.tree.leaves(raw)
+        return {"weights": int(sum(np.size(x) for x in leaves)),
+                "weight_norm": float(np.sqrt(sum(float(np.sum(np.square(np.asarray(x, np.float64)))) for x in leaves)))}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Randomised batches
+
+
+@dataclasses.dataclass(frozen=True)
+class Distribution:
+    """Per-rollout draws (all uniform): plant leaves ``terrain`` ((field, low, high), ...), the initial forward speed
+    [m/s] (crawlers rolling with it, no slip) and a scale on the sensors' noise and bias standard deviations."""
+
+    terrain: tuple[tuple[str, float, float], ...]
+    initial_speed: tuple[float, float] = (0.0, 0.0)
+    noise_scale: tuple[float, float] = (1.0, 1.0)
+
+    def axes(self, kind: LoopKind, params: engine.LoopParams):
+        """``in_axes`` of (params, plant state) for a batch drawn by :meth:`draw` (static, hashable; the plant
+        state is batched whole)."""
+        drawn = {field for field, _, _ in self.terrain}
+        plant_axes = type(params.plant)(*(0 if f in drawn else None for f in params.plant._fields))
+        sensor_axes = type(params.sensors)(*(0 if f in kind.noise_fields else None for f in params.sensors._fields))
+        return engine.LoopParams(plant_axes, sensor_axes, None), 0
+
+    def draw(self, kind: LoopKind, key, batch: int, params: engine.LoopParams, plant_state):
+        """(params with batched leaves, plant state batched, rollout keys (B,)) for ``batch`` rollouts."""
+        dtype = engine.plant_state_dtype(plant_state)
+        k_terrain, k_speed, k_noise, k_rollout = jax.random.split(key, 4)
+
+        def uniform(k, bounds):
+            return jax.random.uniform(k, (batch,), dtype, minval=bounds[0], maxval=bounds[1])
+
+        plant = params.plant._replace(
+            **{field: uniform(jax.random.fold_in(k_terrain, i), (low, high))
+               for i, (field, low, high) in enumerate(self.terrain)}
+        )
+        scale = uniform(k_noise, self.noise_scale)
+        sensor_params = params.sensors._replace(
+            **{field: scale * getattr(params.sensors, field) for field in kind.noise_fields}
+        )
+        speeds = uniform(k_speed, self.initial_speed)
+        states = jax.vmap(kind.with_initial_speed, in_axes=(None, 0))(plant_state, speeds)
+        return engine.LoopParams(plant, sensor_params, params.controller), states, jax.random.split(k_rollout, batch)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Objective and gradient
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """Weights of the tuning objective (module docstring): tracking [1/m], effort [1/(N m)²], velocity
+    [s²/m²]; cvar_alpha ∈ [0, 1] the worst fraction of the batch (0: no CVaR term) with weight cvar_weight."""
+
+    tracking: float = 1.0
+    effort: float = 0.0
+    velocity: float = 0.0
+    cvar_alpha: float = 0.0
+    cvar_weight: float = 1.0
+
+    def rollout_loss(self, terms: RolloutTerms):
+        return self.tracking * terms.tracking + self.effort * terms.effort + self.velocity * terms.velocity
+
+    def batch_loss(self, losses):
+        value = jnp.mean(losses)
+        if self.cvar_alpha > 0:
+            worst = max(1, math.ceil(self.cvar_alpha * losses.shape[0]))
+            value = value + self.cvar_weight * jnp.mean(jax.lax.top_k(losses, worst)[0])
+        return value
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """A tuning problem (static): the loop (with its gradient treatment applied), the loop kind, what is tuned,
+    the batch distribution, the objective, the batch size, the horizon in control steps and the gradient mode
+    ("reverse" or "forward")."""
+
+    loop: engine.ClosedLoop
+    kind: LoopKind
+    parameterisation: Any
+    distribution: Distribution
+    objective: Objective
+    batch: int
+    num_steps: int
+    mode: str = "reverse"
+
+
+def batch_objective(problem: Problem, raw, base_params, initial_state, key):
+    """(J, aux) of one randomised batch: aux holds the per-rollout losses (B,) and :class:`RolloutTerms` (B,)."""
+    params = problem.parameterisation.apply(base_params, raw)
+    params, states, keys = problem.distribution.draw(problem.kind, key, problem.batch, params, initial_state)
+    params_axes, state_axes = problem.distribution.axes(problem.kind, params)
+    _, record = engine.batch_rollout(
+        problem.loop, params, states, keys, problem.num_steps, params_axes=params_axes, state_axes=state_axes,
+        remat=True,
+    )
+    terms = jax.vmap(problem.kind.rollout_terms)(record)
+    losses = problem.objective.rollout_loss(terms)
+    return problem.objective.batch_loss(losses), {"losses": losses, "terms": terms}
+
+
+def objective_and_gradient(problem: Problem, raw, base_params, initial_state, key):
+    """((J, aux), dJ/draw) in ``problem.mode``: reverse (``value_and_grad``) or forward (``jacfwd``)."""
+    fn = functools.partial(batch_objective, problem, base_params=base_params, initial_state=initial_state, key=key)
+    if problem.mode == "reverse":
+        return jax.value_and_grad(fn, has_aux=True)(raw)
+    if problem.mode == "forward":
+
+        def with_value(r):
+            value, aux = fn(r)
+            return value, (value, aux)
+
+        gradient, (value, aux) = jax.jacfwd(with_value, has_aux=True)(raw)
+        return (value, aux), gradient
+    raise ValueError(f"mode {problem.mode!r}: allowed reverse, forward")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Optimiser and train step
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimiserSpec:
+    """Adam with global-norm clipping (``grad_clip`` > 0; 0 = off) and a "constant" or "cosine" schedule decaying
+    from ``learning_rate`` to ``final_fraction`` × it over ``steps``."""
+
+    learning_rate: float
+    steps: int
+    schedule: str = "cosine"
+    grad_clip: float = 1.0
+    final_fraction: float = 0.1
+
+    def schedule_fn(self):
+        if self.schedule == "constant":
+            return optax.constant_schedule(self.learning_rate)
+        if self.schedule == "cosine":
+            return optax.cosine_decay_schedule(self.learning_rate, max(self.steps, 1), alpha=self.final_fraction)
+        raise ValueError(f"schedule {self.schedule!r}: allowed constant, cosine")
+
+    def build(self) -> optax.GradientTransformation:
+        chain = [optax.clip_by_global_norm(self.grad_clip)] if self.grad_clip > 0 else []
+        chain.append(optax.adam(self.schedule_fn()))
+        # Never apply a non-finite update; the driver stops a run that keeps producing them.
+        return optax.apply_if_finite(optax.chain(*chain), max_consecutive_errors=2**30)
+
+
+class TrainState(NamedTuple):
+    """Everything a step depends on: unconstrained parameters, optimiser state, PRNG key (split every step) and
+    the number of steps taken (() int32)."""
+
+    raw: Any
+    opt_state: Any
+    key: jax.Array
+    step: jax.Array
+
+
+def init_state(problem: Problem, optimiser: OptimiserSpec, base_params, key) -> TrainState:
+    """The state before step 1."""
+    dtype = jax.tree.leaves(base_params.plant)[0].dtype
+    raw = problem.parameterisation.initial_raw(base_params, dtype)
+    return TrainState(raw, optimiser.build().init(raw), key, jnp.zeros((), jnp.int32))
+
+
+@functools.partial(jax.jit, static_argnames=("problem", "optimiser"))
+def train_step(problem: Problem, optimiser: OptimiserSpec, state: TrainState, base_params, initial_state):
+    """One optimiser step on a fresh randomised batch. Returns (new state, info of the batch *before* the update:
+    loss, grad_norm (before clipping), finite, mean tracking/effort/velocity terms, worst rollout loss)."""
+    key, batch_key = jax.random.split(state.key)
+    (value, aux), gradient = objective_and_gradient(problem, state.raw, base_params, initial_state, batch_key)
+    grad_norm = optax.global_norm(gradient)
+    updates, opt_state = optimiser.build().update(gradient, state.opt_state, state.raw)
+    raw = optax.apply_updates(state.raw, updates)
+    terms = aux["terms"]
+    info = {
+        "loss": value,
+        "grad_norm": grad_norm,
+        "finite": jnp.isfinite(value) & jnp.isfinite(grad_norm),
+        "tracking": jnp.mean(terms.tracking),
+        "effort": jnp.mean(terms.effort),
+        "velocity": jnp.mean(terms.velocity),
+        "worst": jnp.max(aux["losses"]),
+    }
+    return TrainState(raw, opt_state, key, state.step + 1), info
+
+
+@functools.partial(jax.jit, static_argnames=("problem",))
+def objective_value_and_gradient(problem: Problem, raw, base_params, initial_state, key):
+    """Jitted (J, dJ/draw) of one batch drawn from ``key`` (for tests and diagnostics)."""
+    (value, _), gradient = objective_and_gradient(problem, raw, base_params, initial_state, key)
+    return value, gradient

@@ -1,0 +1,270 @@
+"""Gradient tuning through the closed loop (jaxtrack.tuning, training/tune.py, ``jaxtrack tune``).
+
+* the objective's gradient with respect to each tuned gain matches central finite differences (float64);
+* reverse and forward mode agree;
+* gradients over a randomised batch are finite;
+* a run killed with SIGKILL and resumed (from a checkpoint whose newest file was truncated) ends with the same
+  parameters, bitwise, as an uninterrupted run, with the same losses step by step;
+* bad input gives exit code 2 and one line naming it.
+
+The gradient tests use the tracked position loop on the circle in float64 with a 0.5 s horizon, where the loop's
+saturations (torque and force-PI clips, traction budget, VTVC limit, ITC weight clipping) are inactive on every
+rollout (asserted below), so the objective is smooth in the gains except for the encoder floor; its exact
+derivative is 0 and it is piecewise constant, so a central difference of relative step 1e-8 stays inside one
+piece (a step of 1e-5 already crosses encoder levels and disagrees: ``jaxtrack.tuning`` module docstring).
+
+Finite gradients are checked on 16 batches of 16 randomised rollouts (the resume test's runs, straight-through
+encoder). The issue's batch of 256 is a measured run, not a test (slow): ``python3 -m training.tune_memory
+experiments/tune_circle.toml --batch 256 --horizon 20`` gave a finite gradient over 256 randomised 20 s circle
+rollouts (float32, 2-core CPU, 80 s run).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxtrack import cli, engine, tuning
+from jaxtrack import config as config_lib
+from training import tune
+
+ROOT = Path(__file__).resolve().parent.parent
+CIRCLE = ROOT / "experiments" / "circle.toml"
+GAINS = ["controller.position_p[0,1]", "controller.position_d[0,1]", "controller.force_p", "controller.force_i"]
+EXPERIMENT_SET = ["experiment.dtype=float64", "terrain.surface=firm_sand", "controller.tvnn_checkpoint=tvnn_firm_ground"]
+
+
+def _write_config(path: Path, *, batch=16, horizon=0.5, steps=30, encoder="exact", extra="") -> Path:
+    path.write_text(f"""
+[tune]
+experiment = {json.dumps(str(CIRCLE))}
+variant = "proposed"
+experiment_set = {json.dumps(EXPERIMENT_SET)}
+params = {json.dumps(GAINS)}
+start_scale = 0.3
+seed = 3
+[optimiser]
+learning_rate = 0.05
+steps = {steps}
+batch = {batch}
+horizon = {horizon}
+[distribution]
+friction = [0.5, 0.7]
+shear_modulus = [0.010, 0.017]
+lateral_friction = [0.45, 0.6]
+rolling_resistance = [0.04, 0.08]
+initial_speed = [0.0, 0.05]
+noise_scale = [0.5, 1.5]
+[held_out]
+count = 0
+[checkpoint]
+every = 4
+keep = 2
+[gradients]
+encoder_floor = "{encoder}"
+{extra}
+""")
+    return path
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    path = _write_config(tmp_path_factory.mktemp("tune") / "tune.toml", batch=4)
+    return tune.prepare(tune.load_config(path))
+
+
+def test_gradient_matches_central_finite_differences_and_saturations_are_inactive(setup):
+    """Every gain here is log-parametrised (no constraints), g = exp(z): a central difference in z with step h is
+    one in g with relative step h, and dJ/dg = (dJ/dz) / g, so the relative error of dJ/dz is that of dJ/dg."""
+    problem, built = setup.problem, setup.built
+    key = jax.random.key(11)
+    raw = problem.parameterisation.initial_raw(built.params, jnp.float64)
+    _, gradient = tuning.objective_value_and_gradient(problem, raw, built.params, built.initial_state, key)
+    step = 1e-8
+    for name, value in raw.items():
+        for index in np.ndindex(np.shape(value)):
+            shift = jnp.zeros_like(value).at[index].set(step)
+            plus, _ = tuning.objective_value_and_gradient(problem, {**raw, name: value + shift}, built.params,
+                                                          built.initial_state, key)
+            minus, _ = tuning.objective_value_and_gradient(problem, {**raw, name: value - shift}, built.params,
+                                                           built.initial_state, key)
+            central = float((plus - minus) / (2 * step))
+            exact = float(np.asarray(gradient[name])[index])
+            assert abs(exact - central) <= 1e-4 * abs(exact), (name, index, exact, central)
+            assert abs(exact) > 1e-6
+
+    # the setting is smooth: no saturation or clipping acts on any rollout of the batch over the horizon
+    params = problem.parameterisation.apply(built.params, raw)
+    params, states, keys = problem.distribution.draw(problem.kind, key, problem.batch, params, built.initial_state)
+    axes = problem.distribution.axes(problem.kind, params)
+    _, record = engine.batch_rollout_jit(problem.loop, params, states, keys, problem.num_steps, params_axes=axes[0],
+                                         state_axes=axes[1], remat=False)
+    controller = params.controller
+    force_limit = min(float(controller.torque_limit / controller.sprocket_radius), float(controller.traction_limit))
+    assert float(jnp.max(jnp.abs(record.info.force_reference))) < 0.9 * float(controller.traction_limit)
+    assert float(jnp.max(jnp.abs(record.control))) < 0.9 * float(controller.torque_limit)
+    assert float(jnp.max(jnp.abs(record.control))) / float(controller.sprocket_radius) < 0.9 * force_limit
+    assert float(jnp.max(jnp.abs(record.info.virtual_turning_rate))) < 0.9 * float(controller.vtvc_limit)
+    weights = record.info.weights / controller.mass
+    assert float(jnp.min(weights)) > 0.05 and float(jnp.max(weights)) < 0.95
+
+
+def test_reverse_and_forward_mode_agree(setup):
+    import dataclasses
+
+    key = jax.random.key(5)
+    raw = setup.problem.parameterisation.initial_raw(setup.built.params, jnp.float64)
+    args = (raw, setup.built.params, setup.built.initial_state, key)
+    value_r, reverse = tuning.objective_value_and_gradient(setup.problem, *args)
+    value_f, forward = tuning.objective_value_and_gradient(dataclasses.replace(setup.problem, mode="forward"), *args)
+    assert float(value_r) == pytest.approx(float(value_f), rel=1e-12)
+    for name in reverse:
+        np.testing.assert_allclose(forward[name], reverse[name], rtol=1e-9, atol=0)
+
+
+def _run(args, env, **kwargs):
+    return subprocess.Popen([sys.executable, "-m", "jaxtrack", *map(str, args)], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT, **kwargs)
+
+
+def _log(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except ValueError:
+            break
+    return records
+
+
+def test_sigkill_and_resume_reach_the_same_parameters_with_finite_gradients(tmp_path):
+    """Uninterrupted run vs one killed with SIGKILL after step 9 (checkpoints every 4 steps), whose newest
+    checkpoint is then truncated, and resumed: same losses and final parameters, bitwise. The runs use the
+    straight-through encoder gradient on batches of 16 randomised rollouts; every step's loss and gradient must be
+    finite (a NaN or Inf in any rollout's gradient makes the batch gradient non-finite). A persistent compilation
+    cache shared by the three processes keeps the test fast; results do not depend on it."""
+    config = _write_config(tmp_path / "tune.toml", horizon=0.3, steps=16, encoder="straight_through")
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax_cache"),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+           "JAX_PLATFORMS": "cpu"}
+    whole, broken = tmp_path / "whole", tmp_path / "broken"
+    done = _run(["tune", config, "--out", whole], env)
+    out, err = done.communicate(timeout=600)
+    assert done.returncode == 0, err
+    reference = _log(whole / "log.jsonl")
+    assert len(reference) == 16 and all(r["finite"] for r in reference)
+    assert reference[-1]["loss"] < reference[0]["loss"]
+
+    victim = _run(["tune", config, "--out", broken], env)
+    deadline = time.monotonic() + 300
+    while len(_log(broken / "log.jsonl")) < 10 and victim.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    os.kill(victim.pid, signal.SIGKILL)
+    victim.communicate()
+    assert victim.returncode == -signal.SIGKILL
+    checkpoint_dirs = sorted((broken / "checkpoints").glob("step_*"))
+    assert [p.name for p in checkpoint_dirs][-2:] == ["step_00000004", "step_00000008"], "killed too late"
+    newest = max((p for p in (checkpoint_dirs[-1] / "state").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    newest.write_bytes(newest.read_bytes()[:-7])
+
+    resumed = _run(["tune", config, "--out", broken, "--resume"], env)
+    out, err = resumed.communicate(timeout=600)
+    assert resumed.returncode == 0, err
+    assert "step_00000008 is damaged" in err and "truncated" in err and "resuming from step_00000004" in err
+    again = _log(broken / "log.jsonl")
+    assert [r["step"] for r in again] == list(range(1, 17))
+    assert [r["loss"] for r in again] == [r["loss"] for r in reference]
+    assert [r["grad_norm"] for r in again] == [r["grad_norm"] for r in reference]
+    final_whole = json.loads((whole / "tune.json").read_text())["tuned"]
+    final_resumed = json.loads((broken / "tune.json").read_text())["tuned"]
+    assert final_resumed == final_whole
+    assert (broken / "tuned.toml").read_text() == (whole / "tuned.toml").read_text()
+    # the printed --set line reproduces the tuned gains in the experiment config
+    document = json.loads((whole / "tune.json").read_text())
+    overrides = document["set"].replace("--set ", "").split()
+    tuned = config_lib.load(CIRCLE, overrides).variants["proposed"]["controller"]
+    assert list(tuned["position_p"][:2]) == final_whole["controller.position_p[0,1]"]
+    assert tuned["force_i"] == final_whole["controller.force_i"]
+
+    # resuming with another config is refused, naming the differing key
+    code = subprocess.run([sys.executable, "-m", "jaxtrack", "tune", str(config), "--out", str(broken), "--resume",
+                           "--set", "optimiser.learning_rate=0.01"], env=env, capture_output=True, text=True, cwd=ROOT)
+    assert code.returncode == 2 and len(code.stderr.strip().splitlines()) == 1
+    assert "optimiser.learning_rate" in code.stderr
+
+
+@pytest.mark.parametrize(
+    "change, named",
+    [
+        ({"set": "tune.params=[\"controller.kp\"]"}, "controller.kp"),
+        ({"set": "tune.params=[\"controller.position_p[3]\"]"}, "controller.position_p[3]"),
+        ({"extra": "[constraints.\"controller.force_i\"]\nlow = 200.0\nhigh = 2000.0"}, "controller.force_i"),
+        ({"extra": "[constraints.\"controller.force_p\"]\nhigh = 0.01"}, "controller.force_p"),
+        ({"set": "optimiser.learning_rate=0"}, "optimiser.learning_rate"),
+        ({"set": "optimiser.learning_rate=-0.1"}, "optimiser.learning_rate"),
+        ({"set": "distribution.ground_stiffness=[1.0, 2.0]"}, "distribution.ground_stiffness"),
+        ({"set": "distribution.friction=[0.7, 0.5]"}, "distribution.friction"),
+        ({"set": "tune.variant=nonexistent"}, "tune.variant"),
+        ({"set": "optimiser.schedule=linear"}, "optimiser.schedule"),
+    ],
+)
+def test_bad_input_is_a_one_line_error_naming_it(tmp_path, capsys, change, named):
+    config = _write_config(tmp_path / "tune.toml", extra=change.get("extra", ""))
+    argv = ["tune", str(config), "--out", str(tmp_path / "out")]
+    if "set" in change:
+        argv += ["--set", change["set"]]
+    code = cli.main(argv)
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and named in err and "Traceback" not in err
+
+
+def test_end_to_end_tvnn_refuses_to_overwrite_its_start_checkpoint(tmp_path, capsys):
+    path = tmp_path / "e2e.toml"
+    path.write_text(f"""
+[tune]
+experiment = {json.dumps(str(CIRCLE))}
+[network]
+start = {json.dumps(str(ROOT / "experiments" / "tvnn_firm_ground"))}
+output = {json.dumps(str(ROOT / "experiments" / "tvnn_firm_ground"))}
+""")
+    code = cli.main(["train-tvnn", str(path), "--end-to-end", "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "network.output" in err
+    code = cli.main(["train-tvnn", str(path), "--out", str(tmp_path / "out")])
+    assert code == 2 and "--end-to-end" in capsys.readouterr().err
+
+
+def test_constraints_are_reparametrised_and_cvar_takes_the_worst_rollouts():
+    specs = [
+        tuning.GainSpec("a", "controller.force_p", ("controller", "force_p"), None, "log", None, None, (0.2,)),
+        tuning.GainSpec("b", "controller.force_i", ("controller", "force_i"), None, "box", 10.0, 2000.0, (150.0,)),
+        tuning.GainSpec("c", "controller.vtvc_gain", ("controller", "vtvc_gain"), None, "lower", 0.05, None, (0.1,)),
+        tuning.GainSpec("d", "controller.velocity_p", ("controller", "velocity_p"), None, "upper", None, 3.0, (1.0,)),
+    ]
+    for spec in specs:
+        value = float(spec.start[0])
+        np.testing.assert_allclose(tuning.constrain(spec, jnp.asarray(tuning.unconstrain(spec, value))), value,
+                                   rtol=1e-12)
+        extremes = tuning.constrain(spec, jnp.array([-60.0, 0.0, 60.0]))
+        low = spec.low if spec.low is not None else 0.0
+        assert jnp.all(extremes >= low)
+        if spec.high is not None:
+            assert jnp.all(extremes <= spec.high)
+    losses = jnp.array([1.0, 5.0, 2.0, 4.0])
+    assert float(tuning.Objective(cvar_alpha=0.5, cvar_weight=2.0).batch_loss(losses)) == 3.0 + 2.0 * 4.5
+    assert float(tuning.Objective().batch_loss(losses)) == 3.0
+    gradient = jax.grad(tuning.Objective(cvar_alpha=0.25).batch_loss)(losses)
+    np.testing.assert_allclose(gradient, [0.25, 1.25, 0.25, 0.25])
