@@ -1,11 +1,23 @@
 """Experiment configs: a typed schema with units and ranges, TOML loading, ``--set`` overrides and variants.
 
-A config is one TOML file with the sections of :func:`schema` for its ``controller.kind`` (the common sections
-experiment, vehicle, terrain, sensors, initial, output plus the controller's own: [controller] and [reference] for
-``crawler_velocity``, [controller] and [trajectory] for ``position``). Every value has a type, a unit and an allowed range
-(or set of choices); unknown keys and out-of-range values raise :class:`~jaxtrack.errors.ConfigError` with a one-line
-message naming the key and the allowed range. Missing keys take their defaults; a default of ``None`` means "taken
-from elsewhere" (the terrain coefficients default to the chosen surface preset).
+A config is one TOML file with the sections of :func:`schema` for its ``controller.kind``. Every kind has
+[experiment] (horizon, sample time, dtype, seed), [initial] and [output], plus its own vehicle, ground, sensor and
+controller sections:
+
+* ``crawler_velocity`` and ``position`` (the tracked vehicle of paper 1, :data:`TRACKED_SCHEMA`): [vehicle],
+  [terrain] (``surface`` preset and traction coefficients), [sensors] (encoders, IMU, camera), [controller] and
+  [reference] (crawler_velocity) or [trajectory] (position);
+* ``pdw`` (the three-wheeled rover with a pseudo-driven wheel of paper 2, :data:`ROVER_SCHEMA`): [vehicle] (rover
+  geometry, mass, motors, steering servo), [terrain] (``soil`` preset of :data:`jaxtrack.terramechanics.SOILS`,
+  ``slope_deg`` and optional soil-parameter overrides), [sensors] (PDW force sensor), [controller] (``method`` =
+  ikc or vfc, the ADRC preset and gains), [reference] (body speed and yaw rate) and [evaluation] (the metrics
+  window); its [experiment] defaults to the paper's h = 0.01 s.
+
+Every value has a type, a unit and an allowed range (or set of choices); unknown keys and out-of-range values raise
+:class:`~jaxtrack.errors.ConfigError` with a one-line message naming the key and the allowed range. Missing keys
+take their defaults; a default of ``None`` means "taken from elsewhere" (the tracked terrain coefficients default to
+the chosen surface preset, the rover's soil parameters to the chosen soil preset, the VFC's ADRC settings to the
+``controller.adrc`` preset).
 
 Variants: ``[variants.NAME]`` tables hold overrides (nested tables or dotted keys, e.g.
 ``[variants.concrete.terrain] surface = "concrete"``) applied on top of the base config; all variants of a run share
@@ -30,6 +42,7 @@ from typing import Any
 
 from jaxtrack.errors import ConfigError
 from jaxtrack.terrain import SURFACES
+from jaxtrack.terramechanics import SOIL_RANGES, SOILS
 
 
 @dataclass(frozen=True)
@@ -53,6 +66,8 @@ class Field:
             return "one of " + ", ".join(self.choices)
         if self.kind == "bool":
             return "true or false"
+        if self.kind == "str":
+            return "any string"
         unit = f" {self.unit}" if self.unit else ""
         return f"[{self.low:g}, {self.high:g}]{unit}"
 
@@ -73,16 +88,28 @@ def _choice(default, choices, help=""):
     return Field("str", default, choices=tuple(choices), help=help)
 
 
-COMMON_SCHEMA: dict[str, dict[str, Field]] = {
-    "experiment": {
+def _experiment_section(control_period: float, substeps: int, period_help: str, substeps_help: str) -> dict:
+    return {
         "name": Field("str", "experiment", help="name recorded in metrics.json"),
         "description": Field("str", "", help="free text"),
         "duration": _f(10.0, "s", 1e-3, 3600.0, "simulated time"),
-        "control_period": _f(0.003, "s", 1e-5, 1.0, "controller sample time T (paper 1: 3 ms)"),
-        "substeps": Field("int", 6, "", 1, 1000, None, "plant sub-steps per control period"),
+        "control_period": _f(control_period, "s", 1e-5, 1.0, period_help),
+        "substeps": Field("int", substeps, "", 1, 1000, None, substeps_help),
         "dtype": Field("str", "float32", choices=("float32", "float64"), help="floating-point precision"),
         "seed": Field("int", 0, "", 0, 2**31 - 1, None, "PRNG seed of the rollout key"),
-    },
+    }
+
+
+CONTROLLER_KINDS = ("crawler_velocity", "position", "pdw")
+
+# The sections every kind has unless it replaces them (the pdw kind has its own [experiment] defaults).
+COMMON_SCHEMA: dict[str, dict[str, Field]] = {
+    "experiment": _experiment_section(0.003, 6, "controller sample time T (paper 1: 3 ms)",
+                                      "plant sub-steps per control period"),
+}
+
+# The tracked vehicle of paper 1 (kinds crawler_velocity and position).
+TRACKED_SCHEMA: dict[str, dict[str, Field]] = {
     "vehicle": {
         "mass": _f(5.3, "kg", 1e-3, 1e5, "m (Table 2)"),
         "tread": _f(0.24, "m", 1e-3, 10.0, "W, crawler centreline distance (Table 2)"),
@@ -116,10 +143,106 @@ COMMON_SCHEMA: dict[str, dict[str, Field]] = {
     },
 }
 
-CONTROLLER_KINDS = ("crawler_velocity", "position")
+# The three-wheeled rover of paper 2 (kind pdw). Defaults are those of jaxtrack.plants.rover.default_params and
+# jaxtrack.controllers.pdw (tests/test_pdw_tasks.py pins the equality); ranges those of their validators, so that a
+# value out of range is named here by its config key. Soil parameters default to the terrain.soil preset.
+_SOIL_LIMITS = {name: (float(low), float(high)) for name, (low, high) in SOIL_RANGES.items()}
+ROVER_SCHEMA: dict[str, dict[str, Field]] = {
+    "experiment": _experiment_section(0.01, 2, "controller and ADRC sample time h (paper 2: 0.01 s)",
+                                      "plant sub-steps per control period (2: 5 ms, the stepper is L-stable)"),
+    "vehicle": {
+        "mass": _f(35.0, "kg", 1e-2, 1e5, "m (not in the paper; jaxtrack.plants.rover); sets the wheel loads"),
+        "wheel_radius": _f(0.14, "m", 1e-3, 2.0, "r of every wheel (paper: 140 mm)"),
+        "wheel_width": _f(0.165, "m", 1e-3, 2.0, "b (not in the paper: the wider HIT test wheel)"),
+        "half_track": _f(0.25, "m", 1e-3, 10.0, "d, centre to each front wheel (paper: 250 mm)"),
+        "wheelbase": _f(0.446, "m", 1e-3, 20.0, "L, front axle to PDW centre (paper: 446 mm)"),
+        "caster_offset": _f(0.03116, "m", 0.0, 5.0, "l1, steering axis to PDW centre (paper: 31.16 mm)"),
+        "steer_axis_offset": _f(0.36461, "m", 0.0, 20.0, "l2, centre of mass to steering axis (paper: 364.61 mm)"),
+        "yaw_inertia": _f(None, "kg m^2", 1e-6, 1e6, "I_z; default m (L^2 + (2d)^2)/12"),
+        "cg_height": _f(0.20, "m", 0.0, 10.0, "centre-of-mass height above the ground (static load transfer)"),
+        "wheel_inertia": _f(0.05, "kg m^2", 1e-6, 1e3, "I_w, wheel spin inertia with gear train"),
+        "motor_kp": _f(50.0, "N m s/rad", 0.0, 1e6, "K_p of each wheel's speed loop"),
+        "motor_ki": _f(2500.0, "N m/rad", 0.0, 1e8, "K_i of each wheel's speed loop"),
+        "motor_torque_limit": _f(30.0, "N m", 1e-6, 1e5, "motor torque saturation"),
+        "steer_time_constant": _f(0.05, "s", 1e-4, 10.0, "tau_delta of the PDW steering servo"),
+        "steer_rate_limit": _f(0.5, "rad/s", 1e-4, 100.0, "steering servo rate limit"),
+        "steer_limit": _f(1.4, "rad", 0.0, 1.5707963267948966, "|steering command| limit"),
+        "steer_offset": _f(0.0, "rad", -0.5, 0.5, "zero error of the steering (the servo holds command + offset)"),
+        "gravity": _f(9.81, "m/s^2", 0.1, 100.0, "g"),
+        "slip_velocity_floor": _f(5e-3, "m/s", 1e-7, 1.0, "epsilon of the slip and slip-angle denominators"),
+        "rest_velocity_scale": _f(2e-3, "m/s", 1e-7, 1.0, "v_s below which the longitudinal soil force fades out"),
+    },
+    "terrain": {
+        "soil": _choice("hit_lss1", sorted(SOILS), "soil preset (jaxtrack.terramechanics.SOILS) under all wheels"),
+        "slope_deg": _f(0.0, "deg", -35.0, 35.0, "ground inclination; > 0: heading initial.phi = 0 climbs, "
+                        "< 0: it descends"),
+        "n": _f(None, "", *_SOIL_LIMITS["n"], "sinkage exponent n0; default from the soil preset"),
+        "k_c": _f(None, "N/m^(n+1)", *_SOIL_LIMITS["k_c"], "cohesive modulus; default from the soil preset"),
+        "k_phi": _f(None, "N/m^(n+2)", *_SOIL_LIMITS["k_phi"], "frictional modulus; default from the soil preset"),
+        "c": _f(None, "Pa", *_SOIL_LIMITS["c"], "cohesion; default from the soil preset"),
+        "phi_deg": _f(None, "deg", 0.0, 70.0, "internal friction angle; default from the soil preset"),
+        "K": _f(None, "m", *_SOIL_LIMITS["K"], "shear deformation modulus; default from the soil preset"),
+        "c1": _f(None, "", *_SOIL_LIMITS["c1"], "theta_m = (c1 + c2 s) theta_1; default from the soil preset"),
+        "c2": _f(None, "", *_SOIL_LIMITS["c2"], "default from the soil preset"),
+        "n1": _f(None, "", *_SOIL_LIMITS["n1"], "slip dependence n = n0 + n1 |s|; default from the soil preset"),
+        "rear_ratio": _f(None, "", *_SOIL_LIMITS["rear_ratio"], "exit angle by rear-sinkage ratio (0: theta_2 = 0)"),
+        "K_y": _f(None, "m", *_SOIL_LIMITS["K_y"], "lateral shear modulus (0: equal to K)"),
+    },
+    "sensors": {
+        "force_noise_std": _f(0.5, "N", 0.0, 1e4, "white noise per sample on the PDW's F_DP and F_L"),
+        "force_bias_std": _f(0.0, "N", 0.0, 1e4, "std of a constant per-rollout bias per axis"),
+    },
+    "controller": {
+        "kind": _choice("pdw", CONTROLLER_KINDS, "controller family"),
+        "method": _choice("vfc", ("ikc", "vfc"), "PDW control: inverse kinematics (eqs. 1-3) or velocity "
+                          "following (two ADRC loops); variants may differ"),
+        "adrc": _choice("tuned", ("tuned", "paper"), "ADRC preset of the VFC loops: 'tuned' (jaxtrack.controllers."
+                        "pdw defaults) or 'paper' (Section III-C: paper ESO gains, eq. 18 as printed, order 2, "
+                        "paper NLSEF gains)"),
+        "eso_gains": Field("str", None, choices=("bandwidth", "paper", "han"), help="ESO gain set; default from "
+                           "the preset (tuned: bandwidth, paper: paper)"),
+        "eso_bandwidth": _f(None, "rad/s", 1e-3, 1e5, "omega_0 of the bandwidth gains; default 40 (tuned)"),
+        "nlsef_form": Field("str", None, choices=("pid", "as_printed", "fal_pd"), help="NLSEF form; default from "
+                            "the preset (tuned: pid, paper: as_printed)"),
+        "order": Field("int", None, "", 1, 2, None, "ADRC plant order; default from the preset (tuned 1, paper 2)"),
+        "nlsef_gains": Field("str", None, choices=("tuned", "paper"), help="NLSEF gain set; default from the "
+                             "preset"),
+        "td_speed": _f(50.0, "N/s^2", 1e-6, 1e9, "r0 of the tracking differentiators (paper: 50)"),
+        "alpha1": _f(0.75, "", 0.0, 2.0, "NLSEF fal exponent on e1 (paper: 0.75)"),
+        "alpha2": _f(0.67, "", 0.0, 2.0, "NLSEF fal exponent on e2 (paper: 0.67)"),
+        "drawbar_pull_b0": _f(None, "N/s per rad/s", 1e-6, 1e12, "input gain of the F_DP loop; default "
+                              "jaxtrack.controllers.pdw.DRAWBAR_PULL_B0"),
+        "drawbar_pull_kp": _f(None, "", 0.0, 1e9, "k_P of the F_DP loop; default from nlsef_gains"),
+        "drawbar_pull_ki": _f(None, "", 0.0, 1e9, "k_I of the F_DP loop; default from nlsef_gains"),
+        "drawbar_pull_kd": _f(None, "", 0.0, 1e9, "k_D of the F_DP loop; default from nlsef_gains"),
+        "drawbar_pull_limit": _f(3.0, "rad/s", 1e-9, 1e6, "limit of the PDW wheel-speed correction"),
+        "lateral_force_b0": _f(None, "N/s per rad", 1e-6, 1e12, "input gain of the F_L loop; default "
+                               "jaxtrack.controllers.pdw.LATERAL_FORCE_B0"),
+        "lateral_force_kp": _f(None, "", 0.0, 1e9, "k_P of the F_L loop; default from nlsef_gains"),
+        "lateral_force_ki": _f(None, "", 0.0, 1e9, "k_I of the F_L loop; default from nlsef_gains"),
+        "lateral_force_kd": _f(None, "", 0.0, 1e9, "k_D of the F_L loop; default from nlsef_gains"),
+        "lateral_force_limit": _f(0.8, "rad", 1e-9, 1e6, "limit of the steering-angle correction"),
+        "speed_feedforward": _f(1.0, "", 0.0, 10.0, "k_v, weight of the IKC wheel speed in the VFC command"),
+        "steer_feedforward": _f(1.0, "", 0.0, 10.0, "k_delta, weight of the IKC steering angle in the VFC command"),
+        "drawbar_pull_reference": _f(0.0, "N", -1e4, 1e4, "F_DP reference (paper: 0)"),
+        "lateral_force_reference": _f(0.0, "N", -1e4, 1e4, "F_L reference (paper: 0)"),
+    },
+    "reference": {
+        "speed": _f(0.055, "m/s", -5.0, 5.0, "body speed v_b (paper: 55 mm/s)"),
+        "ramp_time": _f(1.0, "s", 0.0, 1e4, "time to reach the speed from rest"),
+        "yaw_rate": _f(0.0, "rad/s", -5.0, 5.0, "body yaw rate omega_b during the turn (paper Task 3: 0.2)"),
+        "turn_start": _f(0.0, "s", 0.0, 1e6),
+        "turn_end": _f(1e6, "s", 0.0, 1e6),
+    },
+    "evaluation": {
+        "settle_time": _f(4.0, "s", 0.0, 3600.0, "metrics f_in, T_in, slip, ... are taken over [settle_time, "
+                          "duration) (after the start-up transient); *_whole_run over the whole run"),
+    },
+}
 
 KIND_SCHEMAS: dict[str, dict[str, dict[str, Field]]] = {}
 KIND_SCHEMAS["crawler_velocity"] = {
+    **copy.deepcopy(TRACKED_SCHEMA),
     "controller": {
         "kind": _choice("crawler_velocity", CONTROLLER_KINDS, "controller family"),
         "kp": _f(2.0, "N m s/m", 0.0, 1e4, "crawler speed P gain"),
@@ -136,6 +259,7 @@ KIND_SCHEMAS["crawler_velocity"] = {
     },
 }
 KIND_SCHEMAS["position"] = {
+    **copy.deepcopy(TRACKED_SCHEMA),
     "controller": {
         "kind": _choice("position", CONTROLLER_KINDS, "controller family"),
         "position_p": _floats((100.0, 100.0, 0.0), "1/s^2", 0.0, 1e5, "K_pp for (x, y, phi), Table 4"),
@@ -176,6 +300,8 @@ KIND_SCHEMAS["position"] = {
     },
 }
 
+KIND_SCHEMAS["pdw"] = copy.deepcopy(ROVER_SCHEMA)
+
 for _kind_schema in KIND_SCHEMAS.values():
     _kind_schema.update(
         {
@@ -189,6 +315,12 @@ for _kind_schema in KIND_SCHEMAS.values():
             },
         }
     )
+
+
+KIND_SCHEMAS["pdw"]["initial"]["phi"] = _f(0.0, "rad", -100.0, 100.0, "heading; 0 drives straight up a positive "
+                                            "terrain.slope_deg")
+KIND_SCHEMAS["pdw"]["initial"]["speed"] = _f(0.0, "m/s", 0.0, 5.0, "start rolling straight at this speed with every "
+                                              "wheel at zero slip (0: at rest)")
 
 
 def schema(kind: str) -> dict[str, dict[str, Field]]:

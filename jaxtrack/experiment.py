@@ -1,6 +1,13 @@
 """Running a config: build the closed loop of each variant, run all variants side by side as one batch, compute
 metrics, write ``metrics.json``, the resolved config, trajectories and figures.
 
+Kinds: ``crawler_velocity`` and ``position`` (the tracked vehicle of paper 1, built here) and ``pdw`` (the rover with
+a pseudo-driven wheel of paper 2, built by :mod:`jaxtrack.experiment_pdw`, which also defines its metrics, its
+divergence limits and the eq. (22) reductions that ``metrics.json`` holds beside ``runs``). A batch is one
+:class:`~jaxtrack.engine.ClosedLoop` (the first variant's; static), so variants may differ only in numbers: for
+``pdw`` the controller is :class:`jaxtrack.controllers.pdw_switch.SwitchedPDWController`, whose numeric switch lets
+``ikc`` and ``vfc`` variants share one batch.
+
 Every variant is rolled out with the same PRNG key (common random numbers: the variants see the same sensor noise
 draws, so their differences come from what the variants change). Same config and seed give bitwise-identical
 metrics on the same machine and JAX version.
@@ -78,10 +85,16 @@ def _num_steps(exp: dict) -> int:
     return num_steps
 
 
-def build_variant(resolved: dict, config_dir: Path | None = None) -> Built:
-    """Build the closed loop of one resolved variant (validated parameters), by ``controller.kind``."""
+def build_variant(resolved: dict, config_dir: Path | None = None, variant: str | None = None) -> Built:
+    """Build the closed loop of one resolved variant (validated parameters), by ``controller.kind``.
+
+    ``variant`` (the variant's name) only labels parameter errors of the pdw kind."""
     if resolved["controller"]["kind"] == "position":
         return _build_position(resolved, config_dir or Path.cwd())
+    if resolved["controller"]["kind"] == "pdw":
+        from jaxtrack import experiment_pdw
+
+        return experiment_pdw.build_variant(resolved, _num_steps(resolved["experiment"]), variant)
     exp = resolved["experiment"]
     dtype = _dtype(resolved)
     plant_params, sensor_params = _plant_and_sensors(resolved)
@@ -200,7 +213,7 @@ def run_variants(cfg: config_lib.Config):
         jax.config.update("jax_enable_x64", True)
     names = list(cfg.variants)
     config_dir = Path(cfg.source).resolve().parent if cfg.source != "<dict>" else Path.cwd()
-    built = [build_variant(cfg.variants[name], config_dir) for name in names]
+    built = [build_variant(cfg.variants[name], config_dir, name) for name in names]
     first = built[0]
     params = _stack([b.params for b in built])
     initial = _stack([b.initial_state for b in built])
@@ -301,6 +314,10 @@ def variant_metrics(records, index: int, resolved: dict, is_diverged: bool) -> d
     """Metrics of one variant (plain floats; ``None`` where a diverged rollout makes them meaningless)."""
     if resolved["controller"]["kind"] == "position":
         return position_metrics(records, index, resolved, is_diverged)
+    if resolved["controller"]["kind"] == "pdw":
+        from jaxtrack import experiment_pdw
+
+        return experiment_pdw.variant_metrics(records, index, resolved, is_diverged)
     if is_diverged:
         keys = ("slip_ratio_mean_abs", "slip_ratio_max_abs", "distance_travelled", "odometry_error_final",
                 "speed_rmse", "heading_error_final")
@@ -357,20 +374,30 @@ def run(cfg: config_lib.Config, out_dir: str | Path, *, figures: bool | None = N
     start = time.perf_counter()
     names, first, records = run_variants(cfg)
     wall = time.perf_counter() - start
-    flags = diverged(records.plant)
+    kind = cfg.base["controller"]["kind"]
+    if kind == "pdw":
+        from jaxtrack import experiment_pdw
+
+        flags = experiment_pdw.diverged(records, [cfg.variants[name] for name in names])
+    else:
+        flags = diverged(records.plant)
     runs = {name: variant_metrics(records, i, cfg.variants[name], bool(flags[i])) for i, name in enumerate(names)}
+    comparison = experiment_pdw.reductions(runs, cfg.variants) if kind == "pdw" else {}
     document = {
         "experiment": exp["name"],
         "config_sha256": cfg.sha256(),
         **provenance(),
         "wall_s": wall,
+        **comparison,
         "runs": runs,
     }
     (out / "metrics.json").write_text(json.dumps(document, indent=2) + "\n")
     (out / "config.toml").write_text(config_lib.to_toml(cfg.as_dict()))
     arrays = {"time": np.asarray(records.time[0]), "variants": np.asarray(names)}
-    kind = cfg.base["controller"]["kind"]
     for i, name in enumerate(names):
+        if kind == "pdw":
+            arrays.update(experiment_pdw.arrays(records, i, name))
+            continue
         arrays[f"{name}/pose"] = np.asarray(records.plant.pose[i])
         arrays[f"{name}/body_velocity"] = np.asarray(records.plant.body_velocity[i])
         arrays[f"{name}/crawler_speed"] = np.asarray(records.plant.crawler_speed[i])
@@ -392,12 +419,20 @@ def run(cfg: config_lib.Config, out_dir: str | Path, *, figures: bool | None = N
 
         if kind == "position":
             plotting.position_figures(arrays, names, out)
+        elif kind == "pdw":
+            plotting.pdw_figures(arrays, names, out, settle_time=cfg.base["evaluation"]["settle_time"])
         else:
             plotting.crawler_velocity_figures(arrays, names, out)
     for name in names:
         if runs[name]["diverged"]:
             log(f"warning: variant {name!r} diverged (non-finite or runaway state); its metrics are null")
-    log(summary_table(runs))
+    if kind == "pdw":
+        log(summary_table({name: {k: m[k] for k in experiment_pdw.SUMMARY_METRICS} for name, m in runs.items()}))
+        for vfc_name, pair in comparison["reductions"].items():
+            cells = ", ".join("-" if pair[k] is None else f"{pair[k]:.1f} %" for k in ("f_in", "T_in"))
+            log(f"eq. (22) reduction of mean f_in, T_in, {vfc_name} against {pair['ikc']}: {cells}")
+    else:
+        log(summary_table(runs))
     log(f"wrote {out / 'metrics.json'} ({wall:.1f} s)")
     return document
 

@@ -105,3 +105,60 @@ def position_figures(arrays: dict, names: list[str], out: Path) -> list[Path]:
     fig.savefig(paths[-1], dpi=100, bbox_inches="tight")
     plt.close(fig)
     return paths
+
+
+def pdw_figures(arrays: dict, names: list[str], out: Path, settle_time: float = 0.0) -> list[Path]:
+    """Paper 2's Figs. 8 and 10 for every variant overlaid (``pdw_forces.png``): velocities, PDW steering angle, F_DP,
+    F_L (Fig. 8) and the internal force and torque f_in, T_in of eq. (4) (Fig. 10), true values with the force
+    sensor's readings faint; and the paths (``trajectory.png``, Fig. 9). A dotted line marks the start of the
+    metrics window (``settle_time`` [s]). Angles and lateral forces in the plant's frames (counter-clockwise δ, F_L
+    to the left; the paper's φ = −δ and F_L,paper = −F_L); f_in, T_in as in the paper."""
+    out = Path(out)
+    time = arrays["time"]
+    paths = []
+
+    fig, ax = plt.subplots(figsize=(6, 5))
+    for name in names:
+        pose = arrays[f"{name}/pose"]
+        ax.plot(pose[:, 0], pose[:, 1], label=name)
+    ax.set(xlabel="X [m] (up the slope)", ylabel="Y [m]", title="Paths of the centre of mass")
+    ax.axis("equal")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    paths.append(out / "trajectory.png")
+    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+    fig, axes = plt.subplots(3, 2, figsize=(12, 10), sharex=True)
+    (speed_ax, steer_ax), (pull_ax, lateral_ax), (force_ax, torque_ax) = axes
+    for name in names:
+        (line,) = speed_ax.plot(time, arrays[f"{name}/body_velocity"][:, 0] * 1e3, label=f"{name}: body v_r")
+        color = line.get_color()
+        speed_ax.plot(time, arrays[f"{name}/body_reference"][:, 0] * 1e3, ":", color=color, label=f"{name}: v_b command")
+        steer_ax.plot(time, arrays[f"{name}/steer_angle"], color=color, label=f"{name}: δ")
+        steer_ax.plot(time, arrays[f"{name}/steer_command"], ":", color=color, label=f"{name}: δ command")
+        for axis, true_key, measured_key in (
+            (pull_ax, "drawbar_pull", "drawbar_pull_measured"),
+            (lateral_ax, "lateral_force", "lateral_force_measured"),
+            (force_ax, "internal_force", "internal_force_measured"),
+            (torque_ax, "internal_torque", "internal_torque_measured"),
+        ):
+            true_value = arrays[f"{name}/{true_key}"]
+            true_value = true_value[:, 2] if true_value.ndim == 2 else true_value
+            axis.plot(time, arrays[f"{name}/{measured_key}"], color=color, alpha=0.25, linewidth=0.6)
+            axis.plot(time, true_value, color=color, label=f"{name}")
+    speed_ax.set(ylabel="speed [mm/s]", title="(a) body velocity")
+    steer_ax.set(ylabel="δ [rad]", title="(b) PDW steering angle (counter-clockwise)")
+    pull_ax.set(ylabel="F_DP [N]", title="(c) PDW drawbar pull (faint: sensor)")
+    lateral_ax.set(ylabel="F_L [N]", title="(d) PDW lateral force, to the left (faint: sensor)")
+    force_ax.set(ylabel="f_in [N]", xlabel="time [s]", title="(e) internal force f_in, eq. (4)")
+    torque_ax.set(ylabel="T_in [N m]", xlabel="time [s]", title="(f) internal torque T_in, eq. (4)")
+    for axis in axes.ravel():
+        if settle_time > 0:
+            axis.axvline(settle_time, color="k", linestyle=":", linewidth=0.8)
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=7)
+    paths.append(out / "pdw_forces.png")
+    fig.savefig(paths[-1], dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return paths

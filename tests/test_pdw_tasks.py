@@ -1,0 +1,266 @@
+"""Paper 2's three tasks from the bundled configs (experiments/pdw_task{1,2,3}.toml): VFC against IKC, the claims of
+Section IV on two soils, the metrics.json contract of the pdw kind, and bad input through the CLI.
+
+Claims (paper 2, Tables I–III and Section V): VFC reduces the mean internal force f_in by at least 70 % and the mean
+internal torque T_in by at least 80 % against IKC (eq. 22) on each task, and on the 10° slope the front wheels slip
+more with VFC than with IKC (VFC adds no push). Checked on each task's default soil (HIT-LSS1 for Tasks 1 and 3,
+LETE sand for Task 2) and on a second soil, ``ishigami_regolith`` (Ishigami et al.'s lunar regolith simulant), and
+for Task 3 also with the paper's 5° downhill option (``terrain.slope_deg = -5``).
+
+To keep the module near a minute on two cores all 16 rollouts (3 tasks + the downhill option, 2 soils, 2 methods)
+run as one batch (one compilation): the variants of each bundled config, resolved with its overrides, are merged
+into one config. Every rollout is a pure function of its own resolved variant and the common key, so each lane
+equals what ``jaxtrack run`` of that task computes. The shared horizon is 16 s (bundled: 20, 20, 25 s), which keeps
+Task 3's evaluation window (from 11 s) 5 s long; the claims hold with margin at both horizons (README table).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxtrack import cli, config, experiment, experiment_pdw
+from jaxtrack.controllers import adrc, pdw, pdw_switch
+from jaxtrack.plants import rover
+
+ROOT = Path(__file__).resolve().parent.parent
+TASKS = {
+    "task1": ("pdw_task1.toml", ()),
+    "task2": ("pdw_task2.toml", ()),
+    "task3": ("pdw_task3.toml", ()),
+    "task3_downhill": ("pdw_task3.toml", ("terrain.slope_deg=-5",)),
+}
+SECOND_SOIL = "ishigami_regolith"
+HORIZON = 16.0  # [s]
+
+
+def _main(capsys, *argv):
+    code = cli.main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def merged_config() -> config.Config:
+    """The four task configs on their own soil and on SECOND_SOIL, as one config of 16 variants named
+    TASK_SOIL_METHOD (each resolved from its bundled TOML; the shared experiment section has HORIZON)."""
+    variants, base = {}, None
+    for task, (name, extra) in TASKS.items():
+        for soil in (None, SECOND_SOIL):
+            overrides = [f"experiment.duration={HORIZON}", *extra] + ([f"terrain.soil={soil}"] if soil else [])
+            cfg = config.load(ROOT / "experiments" / name, overrides)
+            base = base or cfg.base
+            shared = {k: v for k, v in cfg.base["experiment"].items() if k not in ("name", "description")}
+            assert shared == {k: base["experiment"][k] for k in shared}  # the batch's horizon, rates, dtype, seed
+            for method, resolved in cfg.variants.items():
+                resolved = copy.deepcopy(resolved)
+                resolved["experiment"] = base["experiment"]
+                variants[f"{task}_{resolved['terrain']['soil']}_{method}"] = resolved
+    return config.Config(base, variants, str(ROOT / "experiments" / "pdw_task1.toml"))
+
+
+@pytest.fixture(scope="module")
+def tasks(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pdw_tasks")
+    document = experiment.run(merged_config(), out, figures=True, log=lambda *args: None)
+    assert json.loads((out / "metrics.json").read_text()) == json.loads(json.dumps(document))
+    return document, out
+
+
+def _pairs(document):
+    for name, pair in document["reductions"].items():
+        yield name[: -len("_vfc")], document["runs"][pair["ikc"]], document["runs"][name], pair
+
+
+def test_every_task_and_soil_runs_without_divergence(tasks):
+    document, _ = tasks
+    assert len(document["runs"]) == 16 and len(document["reductions"]) == 8
+    for metrics in document["runs"].values():
+        assert metrics["diverged"] is False
+        assert set(metrics) == {*experiment_pdw.METRICS, "diverged"}
+        for key in ("f_in", "T_in", "f_in_whole_run", "T_in_whole_run"):
+            assert set(metrics[key]) == {"max", "mean"} and 0.0 <= metrics[key]["mean"] <= metrics[key]["max"]
+
+
+def test_vfc_reduces_internal_force_70_and_torque_80_percent_on_every_task(tasks):
+    """The paper's claim (Section V), over the evaluation window. Measured at HORIZON = 16 s, mean |f_in| [N] and
+    |T_in| [N m], IKC → VFC (eq. 22):
+      task1 hit_lss1 0.685 → 0.103 (85.0 %), 0.652 → 0.036 (94.4 %); ishigami 0.818 → 0.110 (86.6 %), 1.136 → 0.054
+      task2 lete_sand 10.65 → 0.165 (98.5 %), 0.312 → 0.047 (84.9 %); ishigami 9.97 → 0.191 (98.1 %), 1.139 → 0.067
+      task3 hit_lss1 2.267 → 0.053 (97.6 %), 0.701 → 0.019 (97.4 %); ishigami 4.07 → 0.078, 1.432 → 0.027
+      task3 5° downhill hit_lss1 5.08 → 0.092 (98.2 %), 0.949 → 0.064 (93.2 %); ishigami 98.5 %, 96.4 %
+    """
+    document, _ = tasks
+    for label, ikc, vfc, pair in _pairs(document):
+        assert pair["f_in"] >= 70.0, (label, pair)
+        assert pair["T_in"] >= 80.0, (label, pair)
+        expected_f = 100.0 * (ikc["f_in"]["mean"] - vfc["f_in"]["mean"]) / ikc["f_in"]["mean"]
+        assert math.isclose(pair["f_in"], expected_f, rel_tol=1e-12)  # eq. (22) from the runs' means
+    headline = document["reductions"]["task1_hit_lss1_vfc"]
+    assert document["reduction_f_in"] == document["reductions"][next(iter(document["reductions"]))]["f_in"]
+    assert document["reduction_f_in"] == headline["f_in"] and document["reduction_T_in"] == headline["T_in"]
+
+
+def test_on_the_slope_vfc_adds_no_push_so_the_front_wheels_slip_more(tasks):
+    """Task 2: IKC's PDW pushes the body (|F_DP| ≈ 10 N), VFC's does not, and the front wheels slip more (measured
+    0.546 → 0.690 on LETE sand, 0.171 → 0.212 on ishigami_regolith; paper: 0.14 → 0.79). Both still climb."""
+    runs = tasks[0]["runs"]
+    for soil in ("lete_sand", SECOND_SOIL):
+        ikc, vfc = runs[f"task2_{soil}_ikc"], runs[f"task2_{soil}_vfc"]
+        assert vfc["slip"] > ikc["slip"] + 0.03
+        assert vfc["body_slip"] > ikc["body_slip"]
+        assert ikc["drawbar_pull"]["mean"] > 8.0 and vfc["drawbar_pull"]["mean"] < 0.5
+        assert 0.0 < vfc["mean_speed"] < ikc["mean_speed"] < 0.055
+
+
+def test_task3_turns_at_about_the_commanded_rate_with_either_controller(tasks):
+    """The body yaw rate follows ω_d = 0.2 rad/s within 0.05 rad/s RMS with both controllers (the front wheels make
+    the turn). The paper's 75 % smaller e_ω with VFC is not reproduced: measured IKC → VFC 0.0174 → 0.0148 rad/s
+    (hit_lss1), 0.0050 → 0.0003 (ishigami_regolith)."""
+    runs = tasks[0]["runs"]
+    for name, metrics in runs.items():
+        if name.startswith("task3"):
+            assert metrics["angular_velocity_error"] < 0.05
+            assert 0.15 < metrics["yaw_rate_mean"] < 0.21
+
+
+def test_pdw_figures_and_trajectories_are_written(tasks):
+    _, out = tasks
+    for name in ("pdw_forces.png", "trajectory.png"):
+        assert (out / name).stat().st_size > 10_000
+    arrays = np.load(out / "trajectories.npz")
+    assert arrays["task1_hit_lss1_vfc/internal_force"].shape == (round(HORIZON / 0.01),)
+    assert arrays["task3_hit_lss1_ikc/drawbar_pull"].shape == (round(HORIZON / 0.01), 3)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The CLI path and the metrics.json contract
+
+
+def test_cli_run_of_a_bundled_task_writes_the_contract(tmp_path, capsys):
+    code, out, err = _main(capsys, "run", ROOT / "experiments" / "pdw_task1.toml", "--out", tmp_path, "--no-figures",
+                           "--set", "experiment.duration=0.6", "--set", "evaluation.settle_time=0.3")
+    assert code == 0, err
+    assert "eq. (22) reduction" in out
+    document = json.loads((tmp_path / "metrics.json").read_text())
+    for key in ("experiment", "config_sha256", "jaxtrack_version", "git_revision", "jax_version", "device",
+                "reduction_f_in", "reduction_T_in", "reductions", "runs"):
+        assert key in document
+    assert document["experiment"] == "pdw_task1" and set(document["runs"]) == {"ikc", "vfc"}
+    assert document["reductions"]["vfc"]["ikc"] == "ikc"
+    assert isinstance(document["reduction_f_in"], float) and isinstance(document["reduction_T_in"], float)
+    for metrics in document["runs"].values():
+        assert metrics["diverged"] is False and set(metrics["f_in"]) == {"max", "mean"}
+    assert config.load(tmp_path / "config.toml").sha256() == document["config_sha256"]
+
+
+def test_schema_describes_both_vehicles(capsys):
+    code, out, _ = _main(capsys, "config", "--schema")
+    assert code == 0
+    assert "# controller.kind = 'pdw'" in out and "# controller.kind = 'crawler_velocity'" in out
+    for key in ("soil = 'hit_lss1'", "slope_deg = 0.0", "phi_deg", "force_noise_std", "method = 'vfc'",
+                "settle_time", "surface = 'loose_sand'", "sprocket_radius"):
+        assert key in out
+
+
+@pytest.mark.parametrize(
+    "override, named",
+    [
+        ("vehicle.mass=0", "vehicle.mass"),  # the wheel loads come from m g: zero load
+        ("vehicle.mass=-35", "vehicle.mass"),  # negative load
+        ("vehicle.wheel_radius=0", "vehicle.wheel_radius"),
+        ("vehicle.wheel_radius=-0.14", "vehicle.wheel_radius"),
+        ("terrain.soil=mud", "terrain.soil"),
+        ("terrain.phi_deg=75", "terrain.phi_deg"),
+        ("terrain.n=0", "terrain.n"),
+        ("terrain.K=0", "terrain.K"),
+        ("terrain.c=-1", "terrain.c"),
+        ("terrain.k_phi=-5", "terrain.k_phi"),
+        ("terrain.slope_deg=-20", "terrain.slope_deg"),  # the PDW lifts off heading downhill
+        ("controller.method=pid", "controller.method"),
+        ("evaluation.settle_time=30", "evaluation.settle_time"),
+        ("variants.vfc.vehicle.mass=0", "variants.vfc: vehicle.mass"),
+    ],
+)
+def test_bad_rover_input_is_one_line_error_with_exit_2(tmp_path, capsys, override, named):
+    code, _, err = _main(capsys, "run", ROOT / "experiments" / "pdw_task1.toml", "--out", tmp_path, "--set", override)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxtrack: error: ") and named in lines[0], err
+    assert "Traceback" not in err
+
+
+def test_unknown_soil_error_lists_the_presets(tmp_path, capsys):
+    _, _, err = _main(capsys, "run", ROOT / "experiments" / "pdw_task2.toml", "--out", tmp_path,
+                      "--set", "terrain.soil=mud")
+    for name in ("dry_sand", "lete_sand", "lunar_nominal", "hit_lss1"):
+        assert name in err
+
+
+def test_soil_errors_found_only_by_the_plant_are_named_by_config_key(tmp_path, capsys):
+    code, _, err = _main(capsys, "run", ROOT / "experiments" / "pdw_task1.toml", "--out", tmp_path,
+                         "--set", "terrain.n=2.0", "--set", "terrain.n1=1.0")
+    assert code == 2 and "terrain.n1" in err and len(err.strip().splitlines()) == 1
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The config against the library
+
+
+def test_config_defaults_are_the_library_defaults():
+    cfg = config.resolve({"controller": {"kind": "pdw"}})
+    resolved = cfg.variants["base"]
+    built = experiment.build_variant(resolved)
+    plant, sensors, controller = built.params
+    for got, want in ((plant, rover.default_params("hit_lss1", 0.0, jnp.float32)),
+                      (sensors, rover.sensor_default_params(jnp.float32)),
+                      (controller.vfc, pdw.vfc_default_params(jnp.float32))):
+        assert jax.tree.structure(got) == jax.tree.structure(want)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            assert a.dtype == b.dtype
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+    assert float(controller.use_vfc) == 1.0
+    assert resolved["experiment"]["control_period"] == pdw.CONTROL_PERIOD
+
+
+def test_paper_adrc_preset_is_section_iii_c():
+    cfg = config.resolve({"controller": {"kind": "pdw", "adrc": "paper"}})
+    loops = experiment.build_variant(cfg.variants["base"]).params.controller.vfc
+    for loop in (loops.drawbar_pull, loops.lateral_force):
+        assert int(loop.order) == 2 and adrc.NLSEF_FORMS[int(loop.nlsef_form)] == "as_printed"
+        np.testing.assert_allclose([float(loop.beta1), float(loop.beta2), float(loop.beta3)],
+                                   [1 / 0.01, 1 / (3 * 0.01**2), 1 / (32 * 0.01**3)], rtol=1e-6)
+        np.testing.assert_allclose([float(loop.td_speed), float(loop.td_filter)], [50.0, 0.01], rtol=1e-6)
+    np.testing.assert_allclose([float(loops.drawbar_pull.kp), float(loops.lateral_force.kp)], [0.30, 0.17], rtol=1e-6)
+
+
+def test_soil_overrides_reach_the_plant():
+    cfg = config.resolve({"controller": {"kind": "pdw"}, "terrain": {"soil": "lete_sand", "phi_deg": 30.0, "K": 0.02,
+                                                                      "slope_deg": -5.0}})
+    plant = experiment.build_variant(cfg.variants["base"]).params.plant
+    np.testing.assert_allclose([float(plant.soil.phi), float(plant.soil.K), float(plant.slope)],
+                               [math.radians(30.0), 0.02, math.radians(-5.0)], rtol=1e-6)
+    np.testing.assert_allclose(float(plant.soil.k_phi), 5301e3, rtol=1e-6)  # the rest from the preset
+
+
+def test_switched_controller_is_either_plain_controller():
+    params = pdw.vfc_default_params(jnp.float64, command=dict(yaw_rate=0.2, turn_start=0.5))
+    measurement = rover.RoverMeasurement(jnp.asarray(3.0), jnp.asarray(-1.5), jnp.array([0.3, 0.4, 0.35]),
+                                         jnp.asarray(-0.2))
+    switched = pdw_switch.SwitchedPDWController()
+    for method, plain, plain_params in (("ikc", pdw.IKCController(), params.command), ("vfc", pdw.VFCController(), params)):
+        selected = pdw_switch.make_params(method, params)
+        state, plain_state = switched.init(selected, measurement), plain.init(plain_params, measurement)
+        for time in (0.0, 0.6, 1.2):
+            state, control, info = switched.step(selected, state, measurement, jnp.asarray(time))
+            plain_state, plain_control, plain_info = plain.step(plain_params, plain_state, measurement, jnp.asarray(time))
+            for a, b in zip((*control, *info), (*plain_control, *plain_info)):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(Exception, match="controller.method"):
+        pdw_switch.make_params("pid", params)
