@@ -24,11 +24,11 @@ def _expose_host_devices() -> None:
 _expose_host_devices()
 
 from jaxtrack import engine, sensors, terramechanics, terrain, trajectories  # noqa: E402
-from jaxtrack.controllers import adrc, crawler_velocity, distribution, position  # noqa: E402
+from jaxtrack.controllers import adrc, crawler_velocity, distribution, pdw, position  # noqa: E402
 from jaxtrack.observers import first_order, heading, tvnn  # noqa: E402
 from jaxtrack.engine import ClosedLoop, LoopParams, LoopState, Record, batch_rollout, rollout, shard_batch  # noqa: E402
 from jaxtrack.errors import ConfigError, JaxtrackError, ParameterError  # noqa: E402
-from jaxtrack.plants import tracked  # noqa: E402
+from jaxtrack.plants import rover, tracked  # noqa: E402
 from jaxtrack.plants.tracked import TrackedParams, TrackedState, TrackedVehicle, state_derivative  # noqa: E402
 from jaxtrack.terrain import SURFACES, track_traction  # noqa: E402
 
@@ -54,8 +54,10 @@ __all__ = [
     "engine",
     "first_order",
     "heading",
+    "pdw",
     "position",
     "rollout",
+    "rover",
     "sensors",
     "shard_batch",
     "state_derivative",

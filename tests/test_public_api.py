@@ -6,7 +6,7 @@ EXPECTED = {
     "ClosedLoop", "ConfigError", "JaxtrackError", "LoopParams", "LoopState", "ParameterError", "Record", "SURFACES",
     "TrackedParams", "TrackedState", "TrackedVehicle", "__version__", "batch_rollout", "crawler_velocity",
     "distribution", "engine", "first_order", "heading", "position", "rollout", "sensors", "shard_batch",
-    "state_derivative", "terrain", "track_traction", "tracked", "trajectories", "tvnn", "adrc", "terramechanics",
+    "state_derivative", "terrain", "track_traction", "tracked", "trajectories", "tvnn", "adrc", "terramechanics", "rover", "pdw",
 }
 
 
