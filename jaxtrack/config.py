@@ -510,35 +510,46 @@ def resolve(data: dict, overrides: list[str] | tuple[str, ...] = (), source: str
     return Config(base, variants, source)
 
 
-def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Config:
-    """Load, validate and resolve a TOML config file with ``--set`` overrides."""
+def read_toml(path: str | Path, what: str = "config file") -> dict:
+    """The parsed TOML file at ``path``; a missing, unreadable or malformed file is a one-line :class:`ConfigError`
+    naming it (``what`` says which file it was meant to be)."""
     path = Path(path)
     try:
         text = path.read_text()
     except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} not found") from None
+        raise ConfigError(f"{what} {str(path)!r} not found") from None
     except OSError as error:
-        raise ConfigError(f"config file {str(path)!r}: {error.strerror}") from None
+        raise ConfigError(f"{what} {str(path)!r}: {error.strerror}") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path}: malformed TOML: {error}") from None
-    return resolve(data, overrides, source=str(path))
+
+
+def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Load, validate and resolve a TOML config file with ``--set`` overrides."""
+    return resolve(read_toml(path), overrides, source=str(Path(path)))
+
+
+def toml_value(value) -> str:
+    """One TOML value (bool, string, float, int, or a list of them; NumPy scalars as their Python value)."""
+    if hasattr(value, "item") and not isinstance(value, (list, tuple, str)):
+        value = value.item()
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    return str(value)
 
 
 def to_toml(data: dict) -> str:
     """Write plain config data (sections of scalars, ``variants`` of dotted overrides) as TOML."""
 
-    def scalar(value):
-        if isinstance(value, bool):
-            return "true" if value else "false"
-        if isinstance(value, str):
-            return json.dumps(value)
-        if isinstance(value, float):
-            return repr(value)
-        if isinstance(value, (list, tuple)):
-            return "[" + ", ".join(scalar(v) for v in value) + "]"
-        return str(value)
+    scalar = toml_value
 
     lines = []
     for section, table in data.items():

@@ -105,6 +105,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxtrack import config as config_lib
 from jaxtrack.errors import ConfigError, JaxtrackError
 
 DISTRIBUTIONS = {
@@ -324,29 +325,8 @@ def resolve(data: dict, overrides=(), source: str = "<dict>", base_dir: Path | N
 def load(path, overrides=()) -> SweepConfig:
     """Load, validate and resolve a sweep TOML file with ``--set`` overrides."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"sweep config file {str(path)!r} not found") from None
-    except OSError as error:
-        raise ConfigError(f"sweep config file {str(path)!r}: {error.strerror}") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: malformed TOML: {error}") from None
+    data = config_lib.read_toml(path, "sweep config file")
     return resolve(data, overrides, str(path), path.resolve().parent)
-
-
-def _toml_value(value) -> str:
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, float):
-        return repr(value)
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    return str(value)
 
 
 def to_toml(cfg: SweepConfig, experiment_sha256: str) -> str:
@@ -361,10 +341,10 @@ def to_toml(cfg: SweepConfig, experiment_sha256: str) -> str:
         "",
         "[sweep]",
     ]
-    lines += [f"{key} = {_toml_value(value)}" for key, value in cfg.sweep.items() if value is not None]
+    lines += [f"{key} = {config_lib.toml_value(value)}" for key, value in cfg.sweep.items() if value is not None]
     for path, spec in cfg.parameters.items():
         lines += ["", f"[parameters.{json.dumps(path)}]"]
-        lines += [f"{key} = {_toml_value(value)}" for key, value in spec.items()]
+        lines += [f"{key} = {config_lib.toml_value(value)}" for key, value in spec.items()]
     return "\n".join(lines) + "\n"
 
 
@@ -637,10 +617,8 @@ class ParameterMap:
 
 def _resolved_with(cfg, variant: str, assignment: dict):
     """The experiment config with ``assignment`` {path: value} set in ``variant`` (validated: ConfigError names it)."""
-    from jaxtrack import config as config_lib
-
     prefix = f"variants.{variant}." if variant != "base" or "variants" in cfg["data"] else ""
-    overrides = [*cfg["overrides"], *(f"{prefix}{path}={_toml_value(value)}" for path, value in assignment.items())]
+    overrides = [*cfg["overrides"], *(f"{prefix}{path}={config_lib.toml_value(value)}" for path, value in assignment.items())]
     try:
         return config_lib.resolve(cfg["data"], overrides, source=cfg["source"])
     except JaxtrackError as error:
@@ -669,17 +647,13 @@ class Sweep:
     def __init__(self, cfg: SweepConfig, log=print):
         import jax
 
-        from jaxtrack import config as config_lib
-
         self.cfg = cfg
         self.log = log
         path = Path(cfg.sweep["experiment"])
         try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"sweep.experiment: experiment config {str(path)!r} not found") from None
-        except (OSError, tomllib.TOMLDecodeError) as error:
-            raise ConfigError(f"sweep.experiment: {path}: {error}") from None
+            data = config_lib.read_toml(path, "experiment config")
+        except ConfigError as error:
+            raise ConfigError(f"sweep.experiment: {error}") from None
         self.experiment_source = {"data": data, "overrides": list(cfg.sweep["experiment_overrides"]),
                                   "source": str(path)}
         self.experiment = config_lib.resolve(data, cfg.sweep["experiment_overrides"], source=str(path))
@@ -757,8 +731,6 @@ class Sweep:
 
     def rollout_config(self, index: int):
         """The experiment :class:`~jaxtrack.config.Config` of rollout ``index`` alone (one variant)."""
-        from jaxtrack import config as config_lib
-
         full = _resolved_with(self.experiment_source, self.variant, self.rollout_values(index))
         return config_lib.Config(full.base, {self.variant: full.variants[self.variant]}, full.source)
 
@@ -988,8 +960,6 @@ def _write_csv(path: Path, table: dict) -> None:
 
 def _prepare_directory(out: Path, cfg: SweepConfig, sw: Sweep, resume: bool) -> None:
     """Process 0: a fresh directory gets sweep.toml; an existing one must hold the same sweep (--resume)."""
-    from jaxtrack import config as config_lib
-
     stored = out / "sweep.toml"
     if stored.exists() or any((out / "chunks").glob("chunk_*.npz")):
         if not resume:
@@ -1174,7 +1144,6 @@ def replay(sweep_dir, index: int, out_dir, *, figures: bool | None = None, log=p
     ``config.toml`` and ``metrics.json`` (the form of ``jaxtrack run``, plus a ``sweep`` entry) into ``out_dir``."""
     import jax
 
-    from jaxtrack import config as config_lib
     from jaxtrack import experiment
 
     sweep_dir, out = Path(sweep_dir), Path(out_dir)

@@ -16,7 +16,6 @@ import json
 import shutil
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import jax
@@ -62,12 +61,7 @@ SCHEMA = {
 def load_config(path: str | Path, overrides=()) -> dict:
     """Validated training config (sections of :data:`SCHEMA`)."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} not found") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: malformed TOML: {error}") from None
+    data = config_lib.read_toml(path)
     resolved = {section: {k: f.default for k, f in fields.items()} for section, fields in SCHEMA.items()}
     items = [(f"{s}.{k}", v) for s, table in data.items() for k, v in (table.items() if isinstance(table, dict) else [(None, table)])]
     items += [config_lib.parse_override(o) for o in overrides]

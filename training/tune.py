@@ -83,7 +83,6 @@ import math
 import re
 import sys
 import time
-import tomllib
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -202,14 +201,7 @@ def load_config(path: str | Path, overrides=(), purpose: str = "gains") -> dict:
 
     ``purpose`` "network" is the schema of ``train-tvnn --end-to-end`` ([network] instead of tune.params)."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} not found") from None
-    except OSError as error:
-        raise ConfigError(f"config file {str(path)!r}: {error.strerror}") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: malformed TOML: {error}") from None
+    data = config_lib.read_toml(path)
     schema = _schema(purpose)
     resolved: dict[str, Any] = {s: {k: f.default for k, f in fields.items()} for s, fields in schema.items()}
     resolved["distribution"] = dict(resolved["distribution"])
