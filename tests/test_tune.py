@@ -268,3 +268,85 @@ def test_constraints_are_reparametrised_and_cvar_takes_the_worst_rollouts():
     assert float(tuning.Objective().batch_loss(losses)) == 3.0
     gradient = jax.grad(tuning.Objective(cvar_alpha=0.25).batch_loss)(losses)
     np.testing.assert_allclose(gradient, [0.25, 1.25, 0.25, 0.25])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# End-to-end TVNN fine-tuning (jaxtrack train-tvnn --end-to-end, training/tvnn_end_to_end.py)
+
+
+def _write_end_to_end_config(path: Path, output: Path) -> Path:
+    """A tiny fine-tuning problem: the generic network (experiments/tvnn, biased low on firm ground) on 2 s of the
+    circle, 2 rollouts a batch, 6 steps of Adam at a constant 3e-4 (measured on the fixed batch below: loss 1.71,
+    then 1.59, 1.51, 1.48, 1.48, 1.50), 2 held-out rollouts of 1.5 s (the force metrics skip the first second)."""
+    path.write_text(f"""
+[tune]
+experiment = {json.dumps(str(CIRCLE))}
+experiment_set = ["terrain.surface=firm_sand"]
+seed = 0
+[network]
+start = {json.dumps(str(ROOT / "experiments" / "tvnn"))}
+output = {json.dumps(str(output))}
+[optimiser]
+learning_rate = 3e-4
+steps = 6
+batch = 2
+horizon = 2.0
+schedule = "constant"
+[objective]
+tracking = 100.0
+velocity = 1e4
+[distribution]
+friction = [0.5, 0.7]
+shear_modulus = [0.010, 0.017]
+[held_out]
+count = 2
+seed = 1000
+duration = 1.5
+[checkpoint]
+every = 6
+""")
+    return path
+
+
+def test_end_to_end_fine_tuning_descends_and_the_after_metrics_use_the_written_network(tmp_path):
+    """(1) Adam steps through the closed loop on one fixed batch lower that batch's loss (the gradient reaches the
+    weights, with the right sign); (2) the driver's "after" metrics are those of the checkpoint it wrote, loaded the
+    way an experiment loads it (controller.tvnn_checkpoint), and differ from the "before" ones."""
+    from training import tvnn_end_to_end
+
+    output = tmp_path / "tvnn_e2e"
+    config = _write_end_to_end_config(tmp_path / "e2e.toml", output)
+    cfg = tune.load_config(config, purpose="network")
+    start = json.dumps(str(ROOT / "experiments" / "tvnn"))
+    setup = tune.prepare(cfg, parameterisation=tuning.NetworkWeights(),
+                         experiment_overrides=[f"controller.tvnn_checkpoint={start}"])
+    problem, built = setup.problem, setup.built
+    fixed = jax.random.key(42)
+    state = tuning.init_state(problem, setup.optimiser, built.params, fixed)
+    losses = []
+    for _ in range(setup.optimiser.steps):
+        state, info = tuning.train_step(problem, setup.optimiser, state._replace(key=fixed), built.params,
+                                        built.initial_state)
+        losses.append(float(info["loss"]))
+    assert all(np.isfinite(losses))
+    assert losses[-1] < 0.92 * losses[0], losses
+
+    document = tvnn_end_to_end.run(str(config), out=str(tmp_path / "out"), log=lambda *_: None,
+                                   progress=lambda *_: None)
+    assert document["steps"] == 6 and document["seeds"] == {"training": 0, "held_out": 1000}
+    assert document["after"]["tvnn_velocity_rmse"] != document["before"]["tvnn_velocity_rmse"]
+    reloaded = tune.prepare(cfg, parameterisation=tuning.NetworkWeights(),
+                            experiment_overrides=[f"controller.tvnn_checkpoint={json.dumps(str(output))}"])
+    raw = reloaded.problem.parameterisation.initial_raw(reloaded.built.params, jnp.float32)
+    metrics, _ = tune.evaluate(reloaded, raw)
+    for key in ("tvnn_velocity_rmse", "velocity_estimate_rmse"):
+        assert metrics[key] == document["after"][key], key
+    assert metrics["positioning_error"] == document["after"]["positioning_error"]
+
+
+def test_end_to_end_held_out_seed_must_differ_from_the_training_seed(tmp_path, capsys):
+    config = _write_end_to_end_config(tmp_path / "e2e.toml", tmp_path / "tvnn_e2e")
+    code = cli.main(["train-tvnn", str(config), "--end-to-end", "--out", str(tmp_path / "out"),
+                     "--set", "held_out.seed=0"])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "held_out.seed" in err
