@@ -268,10 +268,10 @@ def position_metrics(records, index: int, resolved: dict, is_diverged: bool) -> 
     mean |λ| of both crawlers; tvnn_velocity_rmse / naive_velocity_rmse: the TVNN's own output v_x^NN /
     R(θ̇_r + θ̇_l)/2 against the true v_x; velocity_estimate_rmse: the v̂_x the loop uses (the TVNN or encoder
     estimate fused with the accelerometer, :mod:`jaxtrack.controllers.position` step 3);
-    force_opposite_sign_fraction: share of samples after the first second in which the two
-    crawler driving forces have opposite signs (the decoupling of Figs. 8–9); force_correlation: Pearson correlation
-    of the two crawler driving forces over the same samples (near +1: they move together, the interference of
-    Fig. 8).
+    force_opposite_sign_fraction: share of samples after the first second (all samples in runs not longer than
+    1 s) in which the two crawler driving forces have opposite signs (the decoupling of Figs. 8–9);
+    force_correlation: Pearson correlation of the two crawler driving forces over the same samples (near +1: they
+    move together, the interference of Fig. 8).
     """
     if is_diverged:
         return {**{k: None for k in POSITION_METRICS}, "diverged": True}
@@ -291,7 +291,8 @@ def position_metrics(records, index: int, resolved: dict, is_diverged: bool) -> 
     lateral = -np.sin(across) * error[:, 0] + np.cos(across) * error[:, 1]
     true_speed = np.asarray(records.plant.body_velocity[index, :, 0], np.float64)
     force = np.asarray(records.output.driving_force[index], np.float64)
-    after = slice(int(round(1.0 / dt)), None)
+    start = int(round(1.0 / dt))
+    after = slice(start if len(force) - start >= 2 else 0, None)  # runs of up to 1 s: all samples
     return {
         "positioning_error": _stats(np.linalg.norm(error, axis=1)),
         "self_position_error": _stats(np.linalg.norm(pose[:, :2] - response[:, :2], axis=1)),

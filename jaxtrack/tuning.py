@@ -6,7 +6,9 @@ The pieces (all static configuration is hashable, so that :func:`train_step` com
 * :class:`LoopKind`: how the tuner talks to one family of loops (``controller.kind`` of the experiment): which
   parameters may be tuned, which plant leaves a terrain distribution may draw, the per-rollout loss terms, the
   metrics and divergence test of a finished rollout. :data:`LOOP_KINDS` holds the tracked position loop
-  (``"position"``); a second family (the rover) plugs in with :func:`register`.
+  (``"position"``) and the rover with a pseudo-driven wheel (``"pdw"``: ADRC gains of VFC, soil and slope draws,
+  the internal force and torque of paper 2's eq. 21 as the tracking term); other families plug in with
+  :func:`register`.
 * Parameterisations: :class:`Gains` (named gains, each positive by a log-reparametrisation v = exp(z), or inside a
   box constraint by a scaled sigmoid v = lo + (hi − lo) σ(z); a lower bound alone gives v = lo + exp(z), an upper
   bound alone v = hi σ(z) ∈ (0, hi)) and :class:`NetworkWeights` (the TVNN's weights, unconstrained). Both map an
@@ -94,11 +96,13 @@ class LoopKind:
       tunable: (config key, path in LoopParams, size) of every parameter that may be tuned; size 0 marks a pytree
         (network weights, tuned by :class:`NetworkWeights`), 1 a scalar, n > 1 a vector whose components may be
         picked as ``key[i]`` or ``key[i,j]``.
-      terrain_fields: plant-parameter fields a :class:`Distribution` may draw (uniform ranges).
+      terrain_fields: names of the plant parameters a :class:`Distribution` may draw (uniform ranges), as written
+        in a tune config's [distribution].
       terrain_ranges: allowed (low, high) of each of them.
+      terrain_paths: path of each of them in the plant parameters (empty: each name is a top-level field).
       noise_fields: sensor-parameter fields scaled by the noise scale.
       rollout_terms: (Record of one rollout) -> :class:`RolloutTerms`.
-      with_initial_speed: (plant state, forward speed ()) -> plant state moving at that speed.
+      with_initial_speed: (plant params, plant state, forward speed ()) -> plant state moving at that speed.
       with_gradient_treatment: (ClosedLoop, encoder_floor) -> ClosedLoop with the sensors' treatment applied.
       metrics: (records, index, resolved variant, diverged) -> metrics dict of one rollout (``metrics.json`` form).
       diverged: (records.plant batched (B, N, ...)) -> (B,) bool.
@@ -114,6 +118,13 @@ class LoopKind:
     with_gradient_treatment: Callable
     metrics: Callable
     diverged: Callable
+    terrain_paths: tuple[tuple[str, ...], ...] = ()
+
+    def terrain_path(self, field: str) -> tuple[str, ...]:
+        """Path of the drawable plant parameter ``field`` in the plant parameters."""
+        if not self.terrain_paths:
+            return (field,)
+        return self.terrain_paths[self.terrain_fields.index(field)]
 
     def tunable_keys(self) -> tuple[str, ...]:
         return tuple(key for key, _, _ in self.tunable)
@@ -163,7 +174,8 @@ def _position_terms(record) -> RolloutTerms:
     return RolloutTerms(tracking, effort, velocity)
 
 
-def _tracked_initial_speed(plant_state, speed):
+def _tracked_initial_speed(plant_params, plant_state, speed):
+    del plant_params
     velocity = plant_state.body_velocity.at[0].set(speed)
     return plant_state._replace(body_velocity=velocity, crawler_speed=jnp.stack([speed, speed]))
 
@@ -208,6 +220,96 @@ POSITION = register(
         with_gradient_treatment=_tracked_gradient_treatment,
         metrics=_position_metrics,
         diverged=_tracked_diverged,
+    )
+)
+
+
+def _rover_terms(record) -> RolloutTerms:
+    """Paper 2's objective (eq. 21: f_in → 0, T_in → 0) as the tracking term: the mean |f_in| [N] plus the mean
+    |T_in| [N m] of eq. (4) at the PDW (the plant's true values, not the sensor's), each smoothed as
+    √(x² + ε²) with ε = 1 mN (mN m) for a finite gradient at 0; N and N m are added as if over a 1 m lever.
+    Effort: the mean squared departure of the PDW's commands from IKC's feedforward, (ω_c − ω_ff)² [rad²/s²] plus
+    (δ_c − δ_ff)² [rad²] (0 for IKC). Velocity: the mean squared body-velocity error against the body command,
+    (u − v_b)² [m²/s²] plus (ω_z − ω_b)² [rad²/s², as if at 1 m]."""
+    output, info = record.output, record.info
+    tracking = jnp.mean(jnp.sqrt(output.internal_force**2 + 1e-6)) + jnp.mean(
+        jnp.sqrt(output.internal_torque**2 + 1e-6))
+    effort = jnp.mean((record.control.wheel_speed[:, 2] - info.feedforward_speed) ** 2
+                      + (record.control.steer_angle - info.feedforward_steer) ** 2)
+    velocity_error = record.plant.body_velocity[:, jnp.array([0, 2])] - info.body_reference
+    velocity = jnp.mean(jnp.sum(velocity_error**2, axis=-1))
+    return RolloutTerms(tracking, effort, velocity)
+
+
+def _rover_initial_speed(plant_params, plant_state, speed):
+    """Rolling straight at ``speed`` with every wheel at zero slip (:func:`jaxtrack.plants.rover.rolling_state`),
+    keeping the pose and steering angle."""
+    zero = jnp.zeros_like(speed)
+    return plant_state._replace(body_velocity=jnp.stack([speed, zero, zero]),
+                                wheel_speed=jnp.broadcast_to(speed / plant_params.wheel_radius, (3,)))
+
+
+def _rover_gradient_treatment(loop: engine.ClosedLoop, encoder_floor: str) -> engine.ClosedLoop:
+    """The rover's sensors quantise nothing (force sensor and ideal encoders): both treatments are the loop."""
+    if encoder_floor not in ("exact", "straight_through"):
+        raise ValueError(f"encoder_floor {encoder_floor!r}: allowed exact, straight_through")
+    return loop
+
+
+def _rover_metrics(records, index, resolved, is_diverged):
+    from jaxtrack import experiment_pdw
+
+    return experiment_pdw.variant_metrics(records, index, resolved, is_diverged)
+
+
+ROVER_SPEED_LIMIT, ROVER_YAW_RATE_LIMIT = 1.0, 5.0  # [m/s], [rad/s]: the floors of experiment_pdw.diverged
+
+
+def _rover_diverged(plant_records):
+    """:func:`jaxtrack.experiment.diverged`, or a body speed above 1 m/s or a yaw rate above 5 rad/s (the floors of
+    :func:`jaxtrack.experiment_pdw.diverged`, which the tuner's commands of at most 0.1 m/s never raise)."""
+    from jaxtrack import experiment
+
+    flags = np.asarray(experiment.diverged(plant_records))
+    velocity = np.asarray(plant_records.body_velocity, np.float64)
+    with np.errstate(invalid="ignore"):
+        speed = np.nanmax(np.abs(velocity[..., :2]), axis=(-1, -2))
+        yaw_rate = np.nanmax(np.abs(velocity[..., 2]), axis=-1)
+    return flags | (speed > ROVER_SPEED_LIMIT) | (yaw_rate > ROVER_YAW_RATE_LIMIT)
+
+
+def _rover_tunable():
+    entries = []
+    for loop in ("drawbar_pull", "lateral_force"):
+        for gain in ("b0", "kp", "ki", "kd"):
+            entries.append((f"controller.{loop}_{gain}", ("controller", "vfc", loop, gain), 1))
+        entries.append((f"controller.{loop}_limit", ("controller", "vfc", loop, "control_limit"), 1))
+    for name in ("speed_feedforward", "steer_feedforward"):
+        entries.append((f"controller.{name}", ("controller", "vfc", name), 1))
+    return tuple(entries)
+
+
+_ROVER_SOIL_FIELDS = ("n", "k_c", "k_phi", "c", "phi", "K")
+_ROVER_SOIL_RANGES = {  # within terramechanics.SOIL_RANGES, where the wheel model carries the rover's loads
+    "n": (0.3, 2.0), "k_c": (-1e6, 1e6), "k_phi": (1e4, 1e8), "c": (0.0, 1e5), "phi": (0.1, 1.0), "K": (1e-3, 0.1),
+}
+
+ROVER = register(
+    LoopKind(
+        name="pdw",
+        # The ADRC gains of both VFC loops (config keys controller.drawbar_pull_kp, ...; the shared TD speed and
+        # NLSEF exponents are not tunable per loop) and the feedforward weights. Gains act only on vfc variants.
+        tunable=_rover_tunable(),
+        terrain_fields=tuple(f"soil_{name}" for name in _ROVER_SOIL_FIELDS) + ("slope",),
+        terrain_ranges=tuple(_ROVER_SOIL_RANGES[name] for name in _ROVER_SOIL_FIELDS)
+        + ((-math.radians(12.0), math.radians(20.0)),),
+        terrain_paths=tuple(("soil", name) for name in _ROVER_SOIL_FIELDS) + (("slope",),),
+        noise_fields=("force_noise_std", "force_bias_std"),
+        rollout_terms=_rover_terms,
+        with_initial_speed=_rover_initial_speed,
+        with_gradient_treatment=_rover_gradient_treatment,
+        metrics=_rover_metrics,
+        diverged=_rover_diverged,
     )
 )
 
@@ -328,8 +430,9 @@ class Distribution:
     def axes(self, kind: LoopKind, params: engine.LoopParams):
         """``in_axes`` of (params, plant state) for a batch drawn by :meth:`draw` (static, hashable; the plant
         state is batched whole)."""
-        drawn = {field for field, _, _ in self.terrain}
-        plant_axes = type(params.plant)(*(0 if f in drawn else None for f in params.plant._fields))
+        plant_axes = jax.tree.map(lambda _: None, params.plant)
+        for field, _, _ in self.terrain:
+            plant_axes = set_path(plant_axes, kind.terrain_path(field), 0)
         sensor_axes = type(params.sensors)(*(0 if f in kind.noise_fields else None for f in params.sensors._fields))
         return engine.LoopParams(plant_axes, sensor_axes, None), 0
 
@@ -341,16 +444,15 @@ class Distribution:
         def uniform(k, bounds):
             return jax.random.uniform(k, (batch,), dtype, minval=bounds[0], maxval=bounds[1])
 
-        plant = params.plant._replace(
-            **{field: uniform(jax.random.fold_in(k_terrain, i), (low, high))
-               for i, (field, low, high) in enumerate(self.terrain)}
-        )
+        plant = params.plant
+        for i, (field, low, high) in enumerate(self.terrain):
+            plant = set_path(plant, kind.terrain_path(field), uniform(jax.random.fold_in(k_terrain, i), (low, high)))
         scale = uniform(k_noise, self.noise_scale)
         sensor_params = params.sensors._replace(
             **{field: scale * getattr(params.sensors, field) for field in kind.noise_fields}
         )
         speeds = uniform(k_speed, self.initial_speed)
-        states = jax.vmap(kind.with_initial_speed, in_axes=(None, 0))(plant_state, speeds)
+        states = jax.vmap(kind.with_initial_speed, in_axes=(None, None, 0))(params.plant, plant_state, speeds)
         return engine.LoopParams(plant, sensor_params, params.controller), states, jax.random.split(k_rollout, batch)
 
 
@@ -478,7 +580,7 @@ def train_step(problem: Problem, optimiser: OptimiserSpec, state: TrainState, ba
     loss, grad_norm (before clipping), finite, mean tracking/effort/velocity terms, worst rollout loss)."""
     key, batch_key = jax.random.split(state.key)
     (value, aux), gradient = objective_and_gradient(problem, state.raw, base_params, initial_state, batch_key)
-    grad_norm = optax.global_norm(gradient)
+    grad_norm = optax.tree.norm(gradient)
     updates, opt_state = optimiser.build().update(gradient, state.opt_state, state.raw)
     raw = optax.apply_updates(state.raw, updates)
     terms = aux["terms"]

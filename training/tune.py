@@ -334,7 +334,7 @@ def _distribution(cfg: dict, kind: tuning.LoopKind, plant_params) -> tuning.Dist
         terrain.append((name, value[0], value[1]))
     for name in kind.terrain_fields:  # leaves without a range keep the experiment's value (drawn as [v, v])
         if name not in table:
-            value = float(getattr(plant_params, name))
+            value = float(tuning.get_path(plant_params, kind.terrain_path(name)))
             terrain.append((name, value, value))
     return tuning.Distribution(tuple(terrain), table["initial_speed"], table["noise_scale"])
 
