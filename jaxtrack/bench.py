@@ -1,6 +1,32 @@
-"""``jaxtrack bench``: throughput of the closed loop in simulated control steps per second.
+"""``jaxtrack bench``: throughput of the closed loops in simulated control steps per second.
 
-The loop is the engine's :class:`jaxtrack.engine.ClosedLoop` of the tracked vehicle
+Three loops (``--loop``, default all): ``crawler`` (below), ``circle`` — the full position-control loop of
+``experiments/circle.toml`` (variant "proposed": tracked plant with 6 implicit sub-steps, sensors, motor DOBs,
+TVNN, velocity fusion, heading Kalman filter, DFOBs, WOB, PD, VTVC, ITC distribution, force PI), built by
+:func:`jaxtrack.experiment.build_variant`, friction U(0.4, 0.6) per rollout, gradient of the mean positioning error
+with respect to (K_pp,x, K_pp,y, K_fp, K_fi) through the engine's checkpointed scan, next to the NumPy loop of
+:mod:`jaxtrack.bench_numpy_position`; its grad/fwd is also measured on a full 20 s rollout (6667 steps) at batch
+64 — and ``rover`` (``experiments/pdw_task1.toml`` through ``build_variant``, JAX only: the NumPy reference is not
+implemented; gradient of the final plant state's sum of squares with respect to every floating controller leaf).
+
+Profile (circle loop, batch 4096 over 2 host devices, float32, jax 0.10.2, 2-core Xeon VM shared with other jobs;
+per-thunk times from ``jax.profiler`` taken as the 10th percentile × count, so that preemption does not count):
+the optimised HLO has 376 fusions and 15 while loops; one control step runs ~2,150 thunks per device (the step
+body's 101 fusions, 6 plant sub-steps of 78 fusions, and per sub-step two Newton loops of 4 trips × 33 fusions).
+Pieces timed alone (same batch, same run): plant sub-steps 89 % of the loop, the controller 12 % (heading Kalman
+filter 6 %: its 3×3 matrices become (B, 3, 3) dots; TVNN 1.5 %; sin/cos/atan2 of the controller 1 %; DOBs, WOB,
+distribution, PD < 1 %), sensors 3 %. Inside the plant the two crawler Newton solves are ~50 % of the loop, the
+body update (four evaluations of the 8-node skid quadrature, 3×3 solve) ~25 %. XLA:CPU scalarises sin, cos and
+atan2 into libm calls (``sincosf``, ``sinf``, ``cosf``, ``atan2f`` in 8 kernels; 1.6 % of the samples under perf),
+while exp, expm1 and tanh are inlined and vectorised (8 lanes, AVX2 width). Under perf 64 % of the time is in the
+generated kernels, ~15 % in the thunk executor and ~12 % in malloc/free of the runtime: the per-thunk cost, not
+libm, is the overhead. Every fusion of ~2048 elements is also split in two intra-op tasks
+(``outer_dimension_partitions``) on top of the two-device sharding. In float32 the 16 Newton iterations reach a
+fixed point after ~12 (the last ones dither by a few ulps), so the bitwise-exact early exit of
+:func:`jaxtrack.plants.tracked._newton` saves only ~4 %; a tolerance exit (4 ulps) would save 27 % but moves
+crawler speeds by up to 5 ulps, which the plant's chatter test (``reversal_count <= 4``) does not tolerate.
+
+The crawler loop is the engine's :class:`jaxtrack.engine.ClosedLoop` of the tracked vehicle
 (:class:`jaxtrack.plants.tracked.TrackedVehicle` on loose sand, so that the crawlers slip), its sensors
 (:class:`jaxtrack.sensors.TrackedSensors`) and the crawler-velocity PI controller, with T = 3 ms and 6 plant sub-steps
 per control step, all parameters at their defaults except the friction coefficient, drawn per rollout
@@ -42,7 +68,14 @@ from typing import Any
 
 from jaxtrack.errors import ConfigError
 
-DEFAULT_BATCHES = (1, 64, 1024, 4096, 16384)
+DEFAULT_BATCHES = (1, 1024, 4096, 16384)
+LOOPS = ("crawler", "circle", "rover")
+CIRCLE_CONFIG = "circle.toml"
+CIRCLE_VARIANT = "proposed"
+ROVER_CONFIG = "pdw_task1.toml"
+LONG_ROLLOUT_S = 20.0  # the grad/fwd ratio of a full 20 s rollout (6667 control steps of the circle)
+LONG_ROLLOUT_BATCH = 64
+STEPS_TARGET = 5e6  # closed-loop control steps per second of the circle loop at batch 4096
 QUICK_BATCHES = (1, 64, 4096)
 DEFAULT_STEPS = 100
 QUICK_STEPS = 20
@@ -53,6 +86,8 @@ SUBSTEPS = 6
 SURFACE = "loose_sand"
 FRICTION_RANGE = (0.4, 0.6)
 SPEEDUP_TARGET = 10.0
+CIRCLE_SPEEDUP_TARGET = 20.0
+GRAD_RATIO_TARGET = 5.0
 TARGET_BATCH = 4096
 INTERLEAVED_ROUNDS = 3  # extra alternating JAX/NumPy repeats per batch size (see retime_interleaved)
 # A configuration's repeats stop once their total wall time exceeds MIN_TIMED_S (at least MIN_REPEATS repeats,
@@ -79,6 +114,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help=f"control steps per timed rollout, in [1, {MAX_STEPS}] (default {DEFAULT_STEPS}; {QUICK_STEPS} with --quick)",
     )
+    parser.add_argument(
+        "--loop",
+        choices=(*LOOPS, "all"),
+        default="all",
+        help="which closed loop: crawler (plant, sensors, crawler PI), circle (the full position-control loop of "
+        "experiments/circle.toml), rover (experiments/pdw_task1.toml, JAX only) or all (default)",
+    )
+    parser.add_argument("--no-long", action="store_true", help="skip the 20 s rollout's grad/fwd measurement")
     parser.add_argument("--no-numpy", action="store_true", help="skip the NumPy reference")
     parser.add_argument("--no-grad", action="store_true", help="skip the gradient pass")
     parser.add_argument(
@@ -97,6 +140,8 @@ class Settings:
     numpy: bool
     grad: bool
     json_path: str | None
+    loops: tuple[str, ...] = LOOPS
+    long: bool = True
 
 
 def _parse_int(text: Any, option: str, low: int, high: int) -> int:
@@ -135,6 +180,8 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         numpy=not getattr(args, "no_numpy", False),
         grad=not getattr(args, "no_grad", False),
         json_path=getattr(args, "json", None),
+        loops=LOOPS if getattr(args, "loop", "all") in (None, "all") else (args.loop,),
+        long=not getattr(args, "no_long", False) and not quick,
     )
 
 
@@ -402,6 +449,321 @@ def measure_numpy(params, plant_state, batch: int, steps: int, dtype) -> dict:
     }
 
 
+# --------------------------------------------------------------------------------------------------------------
+# The full loops, built from the shipped experiment configs (so that they follow whatever the components become)
+
+
+def build_experiment(config_name: str, dtype: str = "float32", sets: tuple[str, ...] = ()):
+    """:class:`jaxtrack.experiment.Built` of the first variant of a shipped config (``experiments/``)."""
+    from jaxtrack import config as config_lib
+    from jaxtrack import experiment
+
+    path = experiment.SHIPPED_EXPERIMENTS / config_name
+    cfg = config_lib.load(path, [f"experiment.dtype={dtype}", *sets])
+    names = list(cfg.variants)
+    variant = CIRCLE_VARIANT if CIRCLE_VARIANT in names else names[0]
+    return experiment.build_variant(cfg.variants[variant], path.parent, variant)
+
+
+def circle_params_axes(built):
+    """``in_axes`` of the circle bench: the plant friction per rollout, everything else shared."""
+    from jaxtrack import engine
+
+    plant = type(built.params.plant)(*([None] * len(built.params.plant)))._replace(friction=0)
+    return engine.LoopParams(plant, None, None)
+
+
+def circle_gains(controller_params):
+    """(4,) the gains the circle's gradient is taken for: K_pp,x, K_pp,y [1/s²], K_fp [-], K_fi [1/s]."""
+    import jax.numpy as jnp
+
+    p = controller_params
+    return jnp.stack([p.position_p[0], p.position_p[1], p.force_p, p.force_i])
+
+
+def _with_circle_gains(controller_params, gains):
+    position_p = controller_params.position_p.at[0].set(gains[0]).at[1].set(gains[1])
+    return controller_params._replace(position_p=position_p, force_p=gains[2], force_i=gains[3])
+
+
+def circle_forward_function(built, num_steps: int):
+    """``f(friction (B,), keys (B, 2)) -> final LoopState`` of the full circle loop (to be jitted)."""
+    from jaxtrack import engine
+
+    axes = circle_params_axes(built)
+
+    def forward(friction, keys):
+        params = built.params._replace(plant=built.params.plant._replace(friction=friction))
+        final, _ = engine.batch_rollout(
+            built.loop, params, built.initial_state, keys, num_steps, params_axes=axes, state_axes=None
+        )
+        return final
+
+    return forward
+
+
+def circle_loss_function(built, num_steps: int):
+    """``loss(gains (4,), friction, keys) -> mean_b mean_k |p_b(t_k) − p_cmd(t_k)|`` [m], the tuning objective's
+    tracking term (:mod:`jaxtrack.tuning`), through the engine's checkpointed scan, with the tuner's default
+    gradient treatment of the encoder floor (straight-through: forward values bitwise those of the plain loop; the
+    exact derivative of the quantised encoder is useless over seconds, :mod:`jaxtrack.tuning`)."""
+    import jax.numpy as jnp
+
+    from jaxtrack import engine, tuning
+
+    axes = circle_params_axes(built)
+    loop = tuning.POSITION.with_gradient_treatment(built.loop, "straight_through")
+
+    def loss(gains, friction, keys):
+        params = built.params._replace(
+            plant=built.params.plant._replace(friction=friction),
+            controller=_with_circle_gains(built.params.controller, gains),
+        )
+        _, record = engine.batch_rollout(
+            loop, params, built.initial_state, keys, num_steps, params_axes=axes, state_axes=None
+        )
+        error = record.plant.pose[..., :2] - record.info.command[..., :2]
+        return jnp.mean(jnp.sqrt(jnp.sum(error * error, axis=-1) + 1e-12))
+
+    return loss
+
+
+def _float_leaves(tree):
+    import jax
+    import jax.numpy as jnp
+
+    leaves, treedef = jax.tree.flatten(tree)
+    index = [i for i, leaf in enumerate(leaves) if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating)]
+    return leaves, treedef, index
+
+
+def rover_forward_function(built, num_steps: int):
+    """``f(keys (B, 2)) -> final LoopState`` of the rover loop, all parameters shared (to be jitted)."""
+    from jaxtrack import engine
+
+    def forward(keys):
+        final, _ = engine.batch_rollout(
+            built.loop, built.params, built.initial_state, keys, num_steps, params_axes=None, state_axes=None
+        )
+        return final
+
+    return forward
+
+
+def rover_loss_function(built, num_steps: int):
+    """``loss(gains, keys)``: mean over the batch of the sum of squares of the final plant state's floating leaves,
+    differentiated with respect to every floating leaf of the controller parameters (``gains``, a list): a
+    generic objective that follows whatever the rover plant and its controller become."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxtrack import engine
+
+    leaves, treedef, index = _float_leaves(built.params.controller)
+
+    def loss(gains, keys):
+        merged = list(leaves)
+        for i, gain in zip(index, gains):
+            merged[i] = gain
+        params = built.params._replace(controller=jax.tree.unflatten(treedef, merged))
+        final, _ = engine.batch_rollout(
+            built.loop, params, built.initial_state, keys, num_steps, params_axes=None, state_axes=None
+        )
+        squares = [jnp.sum(jnp.reshape(x * x, (x.shape[0], -1)), axis=-1) for x in jax.tree.leaves(final.plant)
+                   if jnp.issubdtype(x.dtype, jnp.floating)]
+        return jnp.mean(sum(squares))
+
+    return loss, [leaves[i] for i in index]
+
+
+def _keys(batch: int, seed: int = 0):
+    """Per-rollout keys placed like :func:`_inputs` (sharded when the batch divides over the devices)."""
+    import jax
+
+    from jaxtrack import engine
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+    devices = jax.local_device_count()
+    if devices > 1 and batch % devices == 0:
+        return engine.shard_batch(keys), devices
+    return jax.device_put(keys, jax.local_devices()[0]), 1
+
+
+def measure_function(fn, args, batch: int, steps: int, devices: int, mode: str, loop: str) -> dict:
+    """Compile ``fn`` (jitted) on ``args`` and time it; a result row like :func:`measure_jax`'s."""
+    import jax
+
+    start = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - start
+
+    def call():
+        return jax.block_until_ready(compiled(*args))
+
+    start = time.perf_counter()
+    out = call()
+    first_s = time.perf_counter() - start
+    timed = _time_calls(call, first_s)
+    times = [wall for wall, _ in timed]
+    best = min(times)
+    row = {
+        "loop": loop, "impl": "jax", "mode": mode, "batch": batch, "steps": steps, "devices": devices,
+        "sharded": devices > 1, "seconds": best, "seconds_all": times, "cpu_s": timed[times.index(best)][1],
+        "steps_per_s": batch * steps / best, "compile_s": compile_s, "first_call_s": first_s,
+        "peak_mem_mb": _memory_mb(compiled, devices), "memory_source": "xla_memory_analysis", "_call": call,
+    }
+    return row, out
+
+
+def _finish_grad_row(row, out):
+    import jax
+    import jax.numpy as jnp
+
+    value, grad = out
+    row["loss"] = float(value)
+    leaves = [jnp.ravel(g) for g in jax.tree.leaves(grad)]
+    flat = jax.device_get(jnp.concatenate(leaves)) if leaves else []
+    row["grad"] = [float(g) for g in flat][:8]
+    row["grad_finite"] = bool(all(math.isfinite(float(g)) for g in flat))
+
+
+def measure_numpy_circle(built, batch: int, steps: int, dtype) -> dict:
+    """Time the NumPy circle loop (:mod:`jaxtrack.bench_numpy_position`) at one batch size."""
+    import numpy as np
+
+    from jaxtrack import bench_numpy_position
+
+    friction = draw_friction(batch).astype(dtype)
+    params = built.params._replace(plant=built.params.plant._replace(friction=friction))
+    kwargs = dict(control_period=built.loop.control_period, substeps=built.loop.substeps,
+                  initial_pose=built.loop.controller.initial_pose, dtype=np.dtype(dtype))
+    out = {}
+
+    def call():
+        out["final"], _ = bench_numpy_position.rollout(params, built.initial_state, batch, steps, **kwargs)
+
+    timed = _time_calls(call)
+    times = [wall for wall, _ in timed]
+    best = min(times)
+    tracemalloc.start()
+    base = tracemalloc.get_traced_memory()[0]
+    bench_numpy_position.rollout(params, built.initial_state, batch, min(steps, 2), **kwargs)
+    peak = tracemalloc.get_traced_memory()[1] - base
+    tracemalloc.stop()
+    return {
+        "loop": "circle", "impl": "numpy", "mode": "forward", "batch": batch, "steps": steps, "devices": 1,
+        "sharded": False, "seconds": best, "seconds_all": times, "cpu_s": timed[times.index(best)][1],
+        "steps_per_s": batch * steps / best, "compile_s": None, "first_call_s": None, "peak_mem_mb": peak / 1e6,
+        "memory_source": "tracemalloc", "_call": call, "mean_final_x": float(np.mean(out["final"].plant.x)),
+    }
+
+
+def run_circle(settings: Settings, log=None) -> tuple[list[dict], dict]:
+    """Rows of the full circle loop (JAX forward, gradient, NumPy) and its long-rollout grad/fwd."""
+    import jax.numpy as jnp
+
+    log = log or _log
+    dtype = jnp.dtype(settings.dtype)
+    built = build_experiment(CIRCLE_CONFIG, settings.dtype)
+    rows: list[dict] = []
+    for batch in settings.batches:
+        friction = jnp.asarray(draw_friction(batch), dtype)
+        keys, devices = _keys(batch)
+        if devices > 1:
+            from jaxtrack import engine
+
+            friction = engine.shard_batch(friction)
+        log(f"circle: jax forward, batch {batch}, {settings.steps} steps")
+        forward, out = measure_function(
+            circle_forward_function(built, settings.steps), (friction, keys), batch, settings.steps, devices,
+            "forward", "circle",
+        )
+        forward["mean_final_x"] = float(jnp.mean(out.plant.pose[:, 0]))
+        group = [forward]
+        rows.append(forward)
+        if settings.grad:
+            log(f"circle: jax grad, batch {batch}")
+            gains = circle_gains(built.params.controller).astype(dtype)
+            grad, out = measure_function(
+                jax_value_and_grad(circle_loss_function(built, settings.steps)), (gains, friction, keys), batch,
+                settings.steps, devices, "grad", "circle",
+            )
+            _finish_grad_row(grad, out)
+            rows.append(grad)
+            group.append(grad)
+        if settings.numpy:
+            log(f"circle: numpy forward, batch {batch}")
+            reference = measure_numpy_circle(built, batch, settings.steps, dtype)
+            rounds = 1 if reference["seconds"] > LONG_CALL_S else INTERLEAVED_ROUNDS
+            retime_interleaved([forward, reference] + group[1:], rounds)
+            forward["speedup_vs_numpy"] = forward["steps_per_s"] / reference["steps_per_s"]
+            rows.append(reference)
+        if settings.grad:
+            group[1]["grad_over_forward"] = group[1]["seconds"] / forward["seconds"]
+        for row in rows:
+            row.pop("_call", None)
+    long = {}
+    if settings.long and settings.grad:
+        steps = int(round(LONG_ROLLOUT_S / built.loop.control_period))
+        batch = LONG_ROLLOUT_BATCH
+        log(f"circle: {LONG_ROLLOUT_S:g} s rollout ({steps} steps), batch {batch}, forward and grad")
+        friction = jnp.asarray(draw_friction(batch), dtype)
+        keys, devices = _keys(batch)
+        if devices > 1:
+            from jaxtrack import engine
+
+            friction = engine.shard_batch(friction)
+        forward, _ = measure_function(circle_forward_function(built, steps), (friction, keys), batch, steps,
+                                      devices, "forward", "circle")
+        gains = circle_gains(built.params.controller).astype(dtype)
+        grad, out = measure_function(jax_value_and_grad(circle_loss_function(built, steps)), (gains, friction, keys),
+                                     batch, steps, devices, "grad", "circle")
+        _finish_grad_row(grad, out)
+        retime_interleaved([forward, grad], 1)
+        long = {
+            "batch": batch, "steps": steps, "forward_s": forward["seconds"], "grad_s": grad["seconds"],
+            "grad_over_forward": grad["seconds"] / forward["seconds"], "compile_forward_s": forward["compile_s"],
+            "compile_grad_s": grad["compile_s"], "peak_mem_forward_mb": forward["peak_mem_mb"],
+            "peak_mem_grad_mb": grad["peak_mem_mb"], "loss": grad["loss"], "grad_finite": grad["grad_finite"],
+        }
+    return rows, long
+
+
+def jax_value_and_grad(fn):
+    """``jax.value_and_grad`` with respect to the first argument."""
+    import jax
+
+    return jax.value_and_grad(fn)
+
+
+def run_rover(settings: Settings, log=None) -> list[dict]:
+    """Rows of the rover loop (JAX forward and gradient; no NumPy reference yet)."""
+    import jax.numpy as jnp
+
+    log = log or _log
+    built = build_experiment(ROVER_CONFIG, settings.dtype)
+    rows = []
+    for batch in settings.batches:
+        keys, devices = _keys(batch)
+        log(f"rover: jax forward, batch {batch}, {settings.steps} steps")
+        forward, _ = measure_function(rover_forward_function(built, settings.steps), (keys,), batch, settings.steps,
+                                      devices, "forward", "rover")
+        forward["numpy"] = "not implemented"
+        rows.append(forward)
+        if settings.grad:
+            log(f"rover: jax grad, batch {batch}")
+            loss, gains = rover_loss_function(built, settings.steps)
+            grad, out = measure_function(jax_value_and_grad(loss), ([jnp.asarray(g) for g in gains], keys), batch,
+                                         settings.steps, devices, "grad", "rover")
+            _finish_grad_row(grad, out)
+            retime_interleaved([forward, grad], 1)
+            grad["grad_over_forward"] = grad["seconds"] / forward["seconds"]
+            rows.append(grad)
+        for row in rows:
+            row.pop("_call", None)
+    return rows
+
+
 def machine_info() -> dict:
     """The machine and software the bench ran on."""
     import jax
@@ -427,7 +789,7 @@ def machine_info() -> dict:
 
 
 def _format_table(rows: list[dict]) -> str:
-    header = ("impl", "mode", "batch", "steps/s", "compile_s", "peak_MB", "grad/fwd", "x numpy")
+    header = ("loop", "impl", "mode", "batch", "steps/s", "compile_s", "peak_MB", "grad/fwd", "x numpy")
     lines = []
     for row in rows:
         def fmt(value, spec):
@@ -435,6 +797,7 @@ def _format_table(rows: list[dict]) -> str:
 
         lines.append(
             (
+                row.get("loop", "crawler"),
                 row["impl"],
                 row["mode"],
                 str(row["batch"]),
@@ -442,14 +805,14 @@ def _format_table(rows: list[dict]) -> str:
                 fmt(row["compile_s"], ".2f"),
                 fmt(row["peak_mem_mb"], ".1f"),
                 fmt(row.get("grad_over_forward"), ".2f"),
-                fmt(row.get("speedup_vs_numpy"), ".1f"),
+                fmt(row.get("speedup_vs_numpy"), ".1f") if "numpy" not in row else "numpy: " + row["numpy"],
             )
         )
     widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(header)]
-    out = ["  ".join(h.rjust(w) if i >= 2 else h.ljust(w) for i, (h, w) in enumerate(zip(header, widths)))]
+    out = ["  ".join(h.rjust(w) if i >= 3 else h.ljust(w) for i, (h, w) in enumerate(zip(header, widths)))]
     out.append("  ".join("-" * w for w in widths))
     for line in lines:
-        out.append("  ".join(c.rjust(w) if i >= 2 else c.ljust(w) for i, (c, w) in enumerate(zip(line, widths))))
+        out.append("  ".join(c.rjust(w) if i >= 3 else c.ljust(w) for i, (c, w) in enumerate(zip(line, widths))))
     return "\n".join(out)
 
 
@@ -516,16 +879,16 @@ def run_bench(settings: Settings, log=_log) -> dict:
         plant_state = tracked.rest_state(dtype=dtype)
         target = reference_end_point(params.controller, settings.steps)
         rows: list[dict] = []
-        for batch in settings.batches:
-            log(f"jax forward, batch {batch}, {settings.steps} steps")
+        for batch in settings.batches if "crawler" in settings.loops else ():
+            log(f"crawler: jax forward, batch {batch}, {settings.steps} steps")
             forward = measure_jax(loop, params, plant_state, batch, settings.steps, dtype, "forward")
             rows.append(forward)
             if settings.grad:
-                log(f"jax grad, batch {batch}")
+                log(f"crawler: jax grad, batch {batch}")
                 grad = measure_jax(loop, params, plant_state, batch, settings.steps, dtype, "grad", target)
                 rows.append(grad)
             if settings.numpy:
-                log(f"numpy forward, batch {batch}")
+                log(f"crawler: numpy forward, batch {batch}")
                 reference = measure_numpy(params, plant_state, batch, settings.steps, dtype)
                 retime_interleaved([forward, reference] + ([grad] if settings.grad else []))
                 forward["speedup_vs_numpy"] = forward["steps_per_s"] / reference["steps_per_s"]
@@ -534,10 +897,35 @@ def run_bench(settings: Settings, log=_log) -> dict:
                 grad["grad_over_forward"] = grad["seconds"] / forward["seconds"]
             for row in rows:
                 row.pop("_call", None)
+                row.setdefault("loop", "crawler")
+        long_rollout = {}
+        if "circle" in settings.loops:
+            circle_rows, long_rollout = run_circle(settings, log)
+            rows += circle_rows
+        if "rover" in settings.loops:
+            rows += run_rover(settings, log)
     finally:
         if settings.dtype == "float64" and not previous_x64:
             jax.config.update("jax_enable_x64", False)
-    speedup = {row["batch"]: row["speedup_vs_numpy"] for row in rows if row.get("speedup_vs_numpy") is not None}
+    def at_target(loop_name, key, mode="forward"):
+        for row in rows:
+            if row["loop"] == loop_name and row["impl"] == "jax" and row["mode"] == mode and row["batch"] == TARGET_BATCH:
+                return row.get(key)
+        return None
+
+    speedup = {row["batch"]: row["speedup_vs_numpy"] for row in rows
+               if row["loop"] == "crawler" and row.get("speedup_vs_numpy") is not None}
+    circle_speedup = at_target("circle", "speedup_vs_numpy")
+    circle_rate = at_target("circle", "steps_per_s")
+    long_ratio = long_rollout.get("grad_over_forward")
+    targets = {
+        "circle_speedup_vs_numpy_4096": {"value": circle_speedup, "target": CIRCLE_SPEEDUP_TARGET,
+                                         "met": None if circle_speedup is None else circle_speedup >= CIRCLE_SPEEDUP_TARGET},
+        "circle_steps_per_s_4096": {"value": circle_rate, "target": STEPS_TARGET,
+                                    "met": None if circle_rate is None else circle_rate >= STEPS_TARGET},
+        "circle_grad_over_forward_20s": {"value": long_ratio, "target": GRAD_RATIO_TARGET,
+                                         "met": None if long_ratio is None else long_ratio <= GRAD_RATIO_TARGET},
+    }
     machine = machine_info()
     machine["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     machine["load_average_start"] = load_start
@@ -554,7 +942,13 @@ def run_bench(settings: Settings, log=_log) -> dict:
             "surface": SURFACE,
             "friction_range": list(FRICTION_RANGE),
             "crawler_solver_iterations": tracked.CRAWLER_SOLVER_ITERATIONS,
-            "grad_wrt": ["controller.kp", "controller.ki"],
+            "loops": list(settings.loops),
+            "grad_wrt": {"crawler": ["controller.kp", "controller.ki"],
+                         "circle": ["controller.position_p[0]", "controller.position_p[1]", "controller.force_p",
+                                    "controller.force_i"],
+                         "rover": "every floating leaf of the controller parameters"},
+            "circle_config": f"experiments/{CIRCLE_CONFIG} variant {CIRCLE_VARIANT}, friction U{FRICTION_RANGE} per rollout",
+            "rover_config": f"experiments/{ROVER_CONFIG}, first variant, numpy: not implemented",
             "timing": "best wall time of repeats after one warm-up call, block_until_ready, then "
             f"{INTERLEAVED_ROUNDS} more rounds alternating the JAX and NumPy forward calls; cpu_s: process CPU "
             "time of that call (all threads), which other processes on the machine do not inflate",
@@ -562,6 +956,8 @@ def run_bench(settings: Settings, log=_log) -> dict:
             "numpy: tracemalloc peak",
         },
         "results": rows,
+        "long_rollout": long_rollout,
+        "targets": targets,
         "speedup_4096": speedup.get(TARGET_BATCH),
         "speedup_target": SPEEDUP_TARGET,
         "total_s": time.perf_counter() - started,
@@ -587,11 +983,17 @@ def run(args: argparse.Namespace) -> int:
     print(_format_table(report["results"]))
     if report["speedup_4096"] is not None:
         print(
-            f"speedup over NumPy at batch {TARGET_BATCH}: {report['speedup_4096']:.1f}x (target {SPEEDUP_TARGET:g}x); "
-            f"total {report['total_s']:.0f} s"
+            f"crawler loop speedup over NumPy at batch {TARGET_BATCH}: {report['speedup_4096']:.1f}x "
+            f"(target {SPEEDUP_TARGET:g}x)"
         )
-    else:
-        print(f"total {report['total_s']:.0f} s")
+    long = report["long_rollout"]
+    if long:
+        print(f"circle, {long['steps']}-step ({LONG_ROLLOUT_S:g} s) rollout at batch {long['batch']}: grad/fwd "
+              f"{long['grad_over_forward']:.2f} (target <= {GRAD_RATIO_TARGET:g})")
+    for name, target in report["targets"].items():
+        if target["value"] is not None:
+            print(f"target {name}: {target['value']:,.2f} vs {target['target']:,g}: {'met' if target['met'] else 'NOT met'}")
+    print(f"total {report['total_s']:.0f} s")
     if settings.json_path:
         with open(settings.json_path, "w", encoding="utf-8") as handle:
             json.dump(report, handle, indent=2)

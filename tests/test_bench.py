@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtrack import bench, bench_numpy, engine, sensors
+from jaxtrack import bench, bench_numpy, bench_numpy_position, engine, sensors
 from jaxtrack.controllers import crawler_velocity
 from jaxtrack.errors import ConfigError
 from jaxtrack.plants import tracked
@@ -150,7 +150,9 @@ def test_bad_options_raise_config_error(options, option):
 
 
 def test_settings_defaults_and_quick():
-    assert bench.settings_from_args(_args()).batches == (1, 64, 1024, 4096, 16384)
+    defaults = bench.settings_from_args(_args())
+    assert defaults.batches == (1, 1024, 4096, 16384) and defaults.loops == ("crawler", "circle", "rover")
+    assert bench.settings_from_args(_args(loop="circle")).loops == ("circle",)
     quick = bench.settings_from_args(_args(quick=True))
     assert quick.batches == bench.QUICK_BATCHES and quick.steps == bench.QUICK_STEPS
     explicit = bench.settings_from_args(_args(quick=True, batches="8,2", steps=7, no_grad=True))
@@ -169,11 +171,11 @@ def test_cli_bad_option_is_one_line_exit_2(capsys):
 def test_run_writes_json(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(bench, "MIN_TIMED_S", 0.0)
     path = tmp_path / "bench.json"
-    assert bench.run(_args(batches="1,2", steps=3, json=path)) == 0
+    assert bench.run(_args(batches="1,2", steps=3, json=path, loop="crawler")) == 0
     table = capsys.readouterr().out
     assert "numpy" in table and "grad" in table and "steps/s" in table
     report = json.loads(path.read_text())
-    assert set(report) >= {"machine", "config", "results", "speedup_4096"}
+    assert set(report) >= {"machine", "config", "results", "speedup_4096", "targets"}
     assert report["speedup_4096"] is None  # batch 4096 not measured
     assert {"cpu_count", "platform", "jax", "devices", "device_count"} <= set(report["machine"])
     rows = report["results"]
@@ -203,3 +205,28 @@ def test_timed_forward_does_not_materialise_the_record():
         temps.append(bench._temp_bytes(compiled))
     # A 200-step record of 64 rollouts would be > 64 * 200 * 40 floats (2 MB).
     assert temps[1] <= temps[0] + 64 * 1024
+
+
+def test_circle_numpy_loop_is_the_jax_loop():
+    """Noise off, float64: 200 control steps (0.6 s) of the full circle loop (TVNN, DOBs, heading filter, WOB, VTVC,
+    ITC distribution, force PI, 6 implicit plant sub-steps) in NumPy reproduce the engine's rollout of
+    ``experiments/circle.toml`` to 1e-10 m, pose by pose, per-rollout friction included."""
+    batch, steps = 2, 200
+    built = bench.build_experiment(bench.CIRCLE_CONFIG, "float64", tuple(f"sensors.{k}=0" for k in NO_NOISE))
+    friction = jnp.asarray(bench.draw_friction(batch), F64)
+    params = built.params._replace(plant=built.params.plant._replace(friction=friction))
+    keys = jax.random.split(jax.random.PRNGKey(3), batch)
+    final, record = jax.jit(
+        lambda p, k: engine.batch_rollout(built.loop, p, built.initial_state, k, steps,
+                                          params_axes=bench.circle_params_axes(built), state_axes=None)
+    )(params, keys)
+    np_final, np_poses = bench_numpy_position.rollout(
+        params, built.initial_state, batch, steps, control_period=built.loop.control_period,
+        substeps=built.loop.substeps, initial_pose=built.loop.controller.initial_pose, dtype=np.float64, record=True,
+    )
+    jax_poses = np.concatenate([np.swapaxes(np.asarray(record.plant.pose), 0, 1), np.asarray(final.plant.pose)[None]])
+    assert np.min(jax_poses[-1, :, 0]) > 0.05  # the vehicles drove along the circle
+    np.testing.assert_allclose(np_poses, jax_poses, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np_final.controller.previous_torque, final.controller.previous_torque, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(np_final.controller.heading_covariance, final.controller.heading.covariance, rtol=0,
+                               atol=1e-14)

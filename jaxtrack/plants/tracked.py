@@ -75,7 +75,8 @@ surface coefficients μ, K, μ_t, f_r from :data:`jaxtrack.terrain.SURFACES`.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+import functools
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -86,7 +87,7 @@ from jaxtrack.terrain import track_traction
 
 LATERAL_QUADRATURE_NODES = 8
 CRAWLER_SOLVER_ITERATIONS = 16
-NEWTON_UNROLL = 4  # Newton iterations unrolled per loop trip (fewer loop-carried copies; 16 unrolled is slower)
+NEWTON_UNROLL = 4  # Newton iterations per loop trip (fewer loop-carried copies; the early exit is tested per trip)
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(LATERAL_QUADRATURE_NODES)
 
 
@@ -360,18 +361,40 @@ def state_derivative(params: TrackedParams, state: TrackedState, torque) -> Trac
 def _solve_crawler_speed(params: TrackedParams, crawler_speed, ground_speed, torque, dt):
     """Backward-Euler crawler speeds v⁺ (2,) [m/s] with frozen ground speeds; implicit gradient (custom_root).
 
-    The two crawlers are solved as two scalar problems: under ``vmap`` every Newton array is then (B,) and
-    vectorises along the batch (a (B, 2) layout vectorises along the 2-long axis on XLA:CPU, 2.3x slower).
+    The two crawlers are two independent scalar problems, solved side by side in one loop (one ``custom_root``
+    whose unknown is the pair (v_r⁺, v_l⁺); its Jacobian is diagonal). They are kept as two scalars rather than a
+    (2,) array: under ``vmap`` every Newton array is then (B,) and vectorises along the batch (a (B, 2) layout
+    vectorises along the 2-long axis on XLA:CPU, 2.3x slower).
     """
     normal = normal_forces(params)
-    speeds = [
-        _solve_one_crawler(params, normal[i], crawler_speed[i], ground_speed[i], torque[i], dt) for i in range(2)
+    problems = [
+        _crawler_problem(params, normal[i], crawler_speed[i], ground_speed[i], torque[i], dt) for i in range(2)
     ]
+
+    def residual(speeds):
+        return tuple(problem.residual(speed) for problem, speed in zip(problems, speeds))
+
+    def solve(residual_fn, _initial_guess):
+        del residual_fn  # the problems' own residuals are the same functions, one per crawler
+        starts = [problem.bracket() for problem in problems]
+        return _newton(problems, starts)
+
+    def tangent_solve(linear_fn, rhs):
+        # The residual of crawler i depends on v_i⁺ only: the Jacobian is diagonal, read off with a ones tangent.
+        diagonal = linear_fn(tuple(jnp.ones_like(r) for r in rhs))
+        return tuple(r / d for r, d in zip(rhs, diagonal))
+
+    speeds = jax.lax.custom_root(residual, (crawler_speed[0], crawler_speed[1]), solve, tangent_solve)
     return jnp.stack(speeds)
 
 
-def _solve_one_crawler(params: TrackedParams, normal_force, crawler_speed, ground_speed, torque, dt):
-    """Scalar backward-Euler crawler speed of one crawler (see :func:`_solve_crawler_speed`).
+class _CrawlerProblem(NamedTuple):
+    residual: Any
+    bracket: Any
+
+
+def _crawler_problem(params: TrackedParams, normal_force, crawler_speed, ground_speed, torque, dt):
+    """The scalar backward-Euler residual of one crawler and its Newton start (see :func:`_solve_crawler_speed`).
 
     The motor force is implicit too (its back-EMF line is as stiff as the traction: τ_s/(R² v_0) ≈ 800 N s/m
     against J_c/h ≈ 2.5 N s/m); it is non-increasing in v⁺, so the residual stays increasing.
@@ -386,7 +409,8 @@ def _solve_one_crawler(params: TrackedParams, normal_force, crawler_speed, groun
         applied = motor_force(params, torque, speed)
         return mass * (speed - crawler_speed) / dt - applied + force
 
-    def solve(residual_fn, _initial_guess):
+    def bracket():
+        """(guess, low, high): the bracket narrowed at the kinks and the monotone Newton start."""
         low = crawler_speed - dt * (force_bound + traction_bound) / mass
         high = crawler_speed + dt * (force_bound + traction_bound) / mass
         # The motor lines' kinks (where the back-EMF line meets the commanded or the current-limited torque) bend
@@ -399,7 +423,7 @@ def _solve_one_crawler(params: TrackedParams, normal_force, crawler_speed, groun
             beyond,
             -beyond,
         ):
-            value = residual_fn(kink)
+            value = residual(kink)
             low = jnp.where((value <= 0) & (kink > low), kink, low)
             high = jnp.where((value >= 0) & (kink < high), kink, high)
         # Start Newton on the side from which it converges monotonically. λ(v⁺) is non-decreasing, concave for
@@ -411,33 +435,62 @@ def _solve_one_crawler(params: TrackedParams, normal_force, crawler_speed, groun
         # tells on which side of each the root lies and narrows the bracket (fewer iterations).
         reach = jnp.maximum(jnp.abs(ground_speed), params.slip_velocity_floor)
         for kink in (-reach, reach, ground_speed - reach, ground_speed + reach, ground_speed):
-            value = residual_fn(kink)
+            value = residual(kink)
             low = jnp.where((value <= 0) & (kink > low), kink, low)
             high = jnp.where((value >= 0) & (kink < high), kink, high)
         # ``value`` is r(v_g) here (last point): the root lies on the concave side when it is <= 0.
-        guess = jnp.where(value <= 0, low, high)
+        return jnp.where(value <= 0, low, high), low, high
 
-        def newton(_, carry):
-            speed, low, high = carry
-            value, slope = jax.jvp(residual_fn, (speed,), (jnp.ones_like(speed),))
-            low = jnp.where(value <= 0, speed, low)
-            high = jnp.where(value >= 0, speed, high)
-            step = value / slope
-            candidate = speed - step
-            # A step spanning the whole bracket lands on the other end, already evaluated: a 2-cycle; bisect.
-            inside = (candidate >= low) & (candidate <= high) & (jnp.abs(step) < high - low)
-            speed = jnp.where(inside, candidate, 0.5 * (low + high))
-            return speed, low, high
+    return _CrawlerProblem(residual, bracket)
 
-        speed, _, _ = jax.lax.fori_loop(
-            0, CRAWLER_SOLVER_ITERATIONS, newton, (guess, low, high), unroll=NEWTON_UNROLL
-        )
-        return speed
 
-    def tangent_solve(linear_fn, rhs):
-        return rhs / linear_fn(jnp.ones_like(rhs))
+def _newton(problems, starts):
+    """Safeguarded Newton iterations on each problem from its (guess, low, high); returns the speeds.
 
-    return jax.lax.custom_root(residual, crawler_speed, solve, tangent_solve)
+    At most :data:`CRAWLER_SOLVER_ITERATIONS` iterations, in loop trips of :data:`NEWTON_UNROLL`; the loop stops
+    early after a trip that left every (speed, low, high) unchanged (under ``vmap``: of every rollout in the batch;
+    a finished rollout is frozen). The iteration map is then periodic with a period dividing the trip length (a
+    fixed point, almost always), and the iteration limit is a multiple of the trip length, so the remaining trips
+    would return the same values: the result is bitwise that of all :data:`CRAWLER_SOLVER_ITERATIONS` iterations.
+    In float32 the last iterations dither by a few ulps before the bracket collapses, so a batch of 4096 circle
+    rollouts still needs about 12 of the 16 (``jaxtrack.bench``, Profile).
+    """
+
+    def newton(problem, carry):
+        speed, low, high = carry
+        value, slope = jax.jvp(problem.residual, (speed,), (jnp.ones_like(speed),))
+        low = jnp.where(value <= 0, speed, low)
+        high = jnp.where(value >= 0, speed, high)
+        step = value / slope
+        candidate = speed - step
+        # A step spanning the whole bracket lands on the other end, already evaluated: a 2-cycle; bisect.
+        inside = (candidate >= low) & (candidate <= high) & (jnp.abs(step) < high - low)
+        speed = jnp.where(inside, candidate, 0.5 * (low + high))
+        return speed, low, high
+
+    def block(carries):
+        for _ in range(NEWTON_UNROLL):
+            carries = tuple(newton(problem, carry) for problem, carry in zip(problems, carries))
+        return carries
+
+    def moved(before, after):
+        changed = [old != new for old, new in zip(jax.tree.leaves(before), jax.tree.leaves(after))]
+        return functools.reduce(jnp.logical_or, changed)
+
+    def cond(state):
+        count, _, moving = state
+        return (count < CRAWLER_SOLVER_ITERATIONS) & moving
+
+    def body(state):
+        count, carries, _ = state
+        new = block(carries)
+        return count + NEWTON_UNROLL, new, moved(carries, new)
+
+    if CRAWLER_SOLVER_ITERATIONS % NEWTON_UNROLL:
+        raise ValueError("CRAWLER_SOLVER_ITERATIONS must be a multiple of NEWTON_UNROLL")
+    initial = (jnp.zeros((), jnp.int32), tuple(starts), jnp.ones((), bool))
+    _, carries, _ = jax.lax.while_loop(cond, body, initial)
+    return tuple(carry[0] for carry in carries)
 
 
 def _solve3(matrix, rhs):
