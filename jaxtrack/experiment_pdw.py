@@ -19,15 +19,12 @@ setting can be overridden on its own. The rover starts at rest at [initial] (hea
 Parameter errors are reported under their config keys (``vehicle.mass``, ``terrain.slope_deg``, ...).
 
 ``initial.speed`` > 0 starts the rover rolling straight at that speed with every wheel at zero slip
-(:func:`jaxtrack.plants.rover.rolling_state`); the bundled tasks do so, with no speed ramp, for two measured limits
-of the plant's 5 ms linearly implicit step that are not modelling choices of this experiment:
-
-* from rest on a slope the wheel forces, faded out below v_s = 2 mm/s by the rest regularisation, switch on
-  within one step: F_DP flips between about ±50 N (±340 N at 5° down) for the first 0.3–0.4 s;
-* a wheel whose centre runs backwards while it spins forwards flips the sign of its drawbar pull (the mirrored
-  wheel model, documented in :mod:`jaxtrack.plants.rover`); the inner front wheel of a 0.2 rad/s turn at 55 mm/s
-  (5 mm/s, the slip-velocity floor) does so after the turn-in, and the step blows up (11 kN lateral force, the body
-  at 2.2 m/s sideways for 0.5 s). Task 3 therefore runs at 0.1 m/s, and :func:`diverged` flags such a blow-up.
+(:func:`jaxtrack.plants.rover.rolling_state`); the bundled tasks do so, with no speed ramp, so that the paper's
+constant-speed runs start at their speed. (They once had to: the plant's earlier linearly implicit step made the
+wheel forces chatter by ±50 N when starting from rest on a slope, and blew up in Task 3 at 55 mm/s where the inner
+front wheel's centre ran backwards; the backward-Euler step and the travel-direction contact of
+:mod:`jaxtrack.plants.rover` removed both, and Task 3 now runs at Tasks 1–2's 55 mm/s. :func:`diverged` still flags
+any blow-up.)
 
 The first tick after a rolling start still carries the zero-slip start (f_in up to ≈ 26 N for one tick), which
 the ``*_whole_run`` maxima include.
@@ -191,8 +188,8 @@ def build_variant(resolved: dict, num_steps: int, variant: str | None = None):
 def diverged(records, variants: list[dict]) -> np.ndarray:
     """(V,) bool: :func:`jaxtrack.experiment.diverged`, or a body speed above max(1 m/s, 10 |reference.speed|) or a
     yaw rate above max(5 rad/s, 10 |reference.yaw_rate|): an order of magnitude beyond anything this rover can
-    drive on soil, i.e. a numerical blow-up of the plant step (such as the one a wheel held near standstill in a
-    tight turn provokes, ``experiments/pdw_task3.toml``)."""
+    drive on soil, i.e. a numerical blow-up of the plant step (such as the one the earlier linearly implicit step
+    had in Task 3 at 55 mm/s, with a wheel held near standstill in a tight turn)."""
     from jaxtrack.experiment import diverged as generic
 
     flags = np.asarray(generic(records.plant))

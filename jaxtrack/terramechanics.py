@@ -35,7 +35,8 @@ substitution θ − θ_end ∝ u³ at its outer end (θ₁ for the front, θ₂ 
 The split at θ_m puts σ's kink on a region boundary. cos θ − cos θ₁ is evaluated as 2 sin(θ₁ − δ/2) sin(δ/2), δ = θ₁ − θ, which stays positive in float32.
 
 The entry angle θ₁ solves W = F_z(θ₁) (F_z increases with θ₁ at fixed s) by a bracketed, safeguarded Newton
-iteration on [0, π/2] with a fixed ``SOLVER_ITERATIONS`` (a ``lax.fori_loop``), started from Bekker's closed-form
+iteration on [0, π/2] with at most ``SOLVER_ITERATIONS`` trips (a ``lax.while_loop`` that stops at the iteration's
+fixed point, with the result of all trips bitwise; see ``_safeguarded_newton``), started from Bekker's closed-form
 static sinkage; it is wrapped in ``jax.lax.custom_root`` so derivatives come from the implicit function theorem,
 dθ₁/dp = −(∂F_z/∂p)/(∂F_z/∂θ₁), not from the iterations. When even θ₁ = π/2 (sinkage = r) cannot carry the load
 the solver returns π/2 and ``WheelForces.vertical_residual`` is negative; :func:`validate_operating_point` rejects
@@ -70,7 +71,7 @@ from jaxtrack.errors import ParameterError, check_ranges
 
 QUADRATURE_NODES = 24  # Gauss–Legendre nodes per contact region (front and rear)
 # Safeguarded Newton/bisection trips for θ₁; from Bekker's guess every preset is at < 1e-15 W after 6.
-SOLVER_ITERATIONS = 40
+SOLVER_ITERATIONS = 40  # an even number (the solver runs in pairs, stopping early at a fixed point)
 MAX_ENTRY_ANGLE = 0.5 * math.pi  # [rad] upper end of the θ₁ bracket: sinkage equal to the wheel radius
 _GRADING_POWER = 3  # θ − θ_end ∝ u^3 near the singular end of each region
 _MAX_STRESS_RATIO_BOUNDS = (0.01, 0.99)  # clip of θ_m/θ₁
@@ -399,11 +400,14 @@ def _bekker_entry_angle(soil_params, wheel_params, load, slip):
 
 
 def _safeguarded_newton(residual, guess):
-    """Root of the increasing ``residual`` on [0, π/2]: Newton steps kept inside the bracket, bisection otherwise;
-    ``SOLVER_ITERATIONS`` fixed trips of a ``lax.fori_loop`` (residual(0) = −W < 0 is implied, not evaluated)."""
+    """Root of the increasing ``residual`` on [0, π/2]: Newton steps kept inside the bracket, bisection otherwise
+    (residual(0) = −W < 0 is implied, not evaluated). At most ``SOLVER_ITERATIONS`` trips, run in pairs by a
+    ``lax.while_loop`` that stops once a pair has left (θ₁, lower, upper) unchanged: the iteration is then at a fixed
+    point or a 2-cycle, so the remaining pairs would return the same values and the result is bitwise that of all
+    ``SOLVER_ITERATIONS`` trips (typically 4–8 of them; under ``vmap`` the slowest lane decides)."""
     one = jnp.ones_like(guess)
 
-    def trip(_, carry):
+    def trip(carry):
         x, lower, upper = carry
         value, slope = jax.jvp(residual, (x,), (one,))
         below = value < 0
@@ -413,8 +417,18 @@ def _safeguarded_newton(residual, guess):
         inside = (slope > 0) & (newton >= lower) & (newton <= upper)
         return jnp.where(inside, newton, 0.5 * (lower + upper)), lower, upper
 
+    def unfinished(state):
+        count, _, moving = state
+        return (count < SOLVER_ITERATIONS) & moving
+
+    def pair(state):
+        count, carry, _ = state
+        new = trip(trip(carry))
+        moving = functools.reduce(jnp.logical_or, [a != b for a, b in zip(carry, new)])
+        return count + 2, new, moving
+
     start = (guess, jnp.zeros_like(guess), jnp.full_like(guess, MAX_ENTRY_ANGLE))
-    root, _, _ = jax.lax.fori_loop(0, SOLVER_ITERATIONS, trip, start)
+    _, (root, _, _), _ = jax.lax.while_loop(unfinished, pair, (jnp.zeros((), jnp.int32), start, jnp.ones((), bool)))
     return root
 
 

@@ -93,8 +93,8 @@ def test_vfc_reduces_internal_force_70_and_torque_80_percent_on_every_task(tasks
     |T_in| [N m], IKC → VFC (eq. 22):
       task1 hit_lss1 0.685 → 0.103 (85.0 %), 0.652 → 0.036 (94.4 %); ishigami 0.818 → 0.110 (86.6 %), 1.136 → 0.054
       task2 lete_sand 10.65 → 0.165 (98.5 %), 0.312 → 0.047 (84.9 %); ishigami 9.97 → 0.191 (98.1 %), 1.139 → 0.067
-      task3 hit_lss1 2.267 → 0.053 (97.6 %), 0.701 → 0.019 (97.4 %); ishigami 4.07 → 0.078, 1.432 → 0.027
-      task3 5° downhill hit_lss1 5.08 → 0.092 (98.2 %), 0.949 → 0.064 (93.2 %); ishigami 98.5 %, 96.4 %
+      task3 (55 mm/s) hit_lss1 3.947 → 0.075 (98.1 %), 0.532 → 0.024 (95.4 %); ishigami 7.646 → 0.123, 1.401 → 0.033
+      task3 5° downhill hit_lss1 6.106 → 0.095 (98.4 %), 0.263 → 0.038 (85.4 %); ishigami 98.5 %, 96.4 %
     """
     document, _ = tasks
     for label, ikc, vfc, pair in _pairs(document):
@@ -121,8 +121,8 @@ def test_on_the_slope_vfc_adds_no_push_so_the_front_wheels_slip_more(tasks):
 
 def test_task3_turns_at_about_the_commanded_rate_with_either_controller(tasks):
     """The body yaw rate follows ω_d = 0.2 rad/s within 0.05 rad/s RMS with both controllers (the front wheels make
-    the turn). The paper's 75 % smaller e_ω with VFC is not reproduced: measured IKC → VFC 0.0174 → 0.0148 rad/s
-    (hit_lss1), 0.0050 → 0.0003 (ishigami_regolith)."""
+    the turn). The paper's 75 % smaller e_ω with VFC is not reproduced: measured at 55 mm/s IKC → VFC
+    0.0145 → 0.0150 rad/s (hit_lss1), 0.0005 → 0.0004 (ishigami_regolith)."""
     runs = tasks[0]["runs"]
     for name, metrics in runs.items():
         if name.startswith("task3"):
@@ -158,6 +158,25 @@ def test_cli_run_of_a_bundled_task_writes_the_contract(tmp_path, capsys):
     for metrics in document["runs"].values():
         assert metrics["diverged"] is False and set(metrics["f_in"]) == {"max", "mean"}
     assert config.load(tmp_path / "config.toml").sha256() == document["config_sha256"]
+
+
+def test_task3_at_55_mm_s_turns_in_without_blowing_up(tmp_path, capsys):
+    """Task 3 at Tasks 1–2's 55 mm/s, through the turn-in (the turn starts at 1 s): the inner front wheel turns at
+    5 mm/s, the slip-velocity floor, with its centre near standstill. The earlier linearly implicit plant step blew up
+    here (11 kN lateral force, the body at 2.2 m/s sideways); the forces must stay within the soil's strength."""
+    code, _, err = _main(capsys, "run", ROOT / "experiments" / "pdw_task3.toml", "--out", tmp_path, "--no-figures",
+                         "--set", "reference.speed=0.055", "--set", "initial.speed=0.055",
+                         "--set", "experiment.duration=3.0", "--set", "evaluation.settle_time=2.0")
+    assert code == 0, err
+    document = json.loads((tmp_path / "metrics.json").read_text())
+    assert all(metrics["diverged"] is False for metrics in document["runs"].values())
+    arrays = np.load(tmp_path / "trajectories.npz")
+    for method in ("ikc", "vfc"):
+        loads = arrays[f"{method}/load"].max(axis=0)
+        assert np.all(np.abs(arrays[f"{method}/drawbar_pull"]).max(axis=0) < 1.2 * loads)
+        assert np.all(np.abs(arrays[f"{method}/lateral_force"]).max(axis=0) < 1.2 * loads)
+        assert np.abs(arrays[f"{method}/body_velocity"][:, :2]).max() < 0.1
+        assert np.abs(arrays[f"{method}/body_velocity"][-50:, 2]).mean() > 0.1  # turning
 
 
 def test_schema_describes_both_vehicles(capsys):

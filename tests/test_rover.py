@@ -143,6 +143,103 @@ def test_free_rolling_rover_does_not_run_away_down_soft_soil():
     assert 0.0 < float(final.body_velocity[0]) < 2e-3
 
 
+# --------------------------------------------------------------------------------------------------------------
+# Standstill and reversing travel (the contact blend and the Newton-solved backward-Euler step)
+
+RECORD_STEPS = 300  # 1.5 s at 5 ms: one compilation of record_steps for every test below
+RECORD_DT = 0.005  # [s], the plant step of the bundled experiments
+
+
+@functools.partial(jax.jit, static_argnums=4)
+def record_steps(params, state, control, dt, num_steps):
+    """States and outputs of ``num_steps`` plant steps under a constant control (leading time axis)."""
+
+    def body(carry, _):
+        new, output = rover.step(params, carry, control, dt)
+        return new, (new, output)
+
+    return jax.lax.scan(body, state, None, length=num_steps)[1]
+
+
+@pytest.mark.parametrize("slope_deg", [10.0, -5.0])
+def test_rover_parked_on_a_slope_holds_without_chattering(slope_deg):
+    # Heading ψ = 0 up (10°) or down (−5°) the slope, motors holding zero speed. Before: F_DP flipped by ±129 N from
+    # step to step (the rest fade tanh((V² + (rω)²)/v_s²) removed the holding force) and the rover slid at 1.1 mm/s.
+    params = rover.default_params("hit_lss1", slope_deg, F64)
+    states, output = record_steps(params, rover.rest_state(dtype=F64), constant_speed_control(0.0), RECORD_DT,
+                                  RECORD_STEPS)
+    pull = np.asarray(output.drawbar_pull)
+    # Measured: ≤ 0.035 N (10°), 0.021 N (−5°) per step after the first 0.1 s.
+    assert np.abs(np.diff(pull[20:], axis=0)).max() < 0.5
+    # The slip-dependent shear holds the rover: Σ F_DP balances the downhill pull m g sin α at the creep speed.
+    weight_along = 35.0 * 9.81 * math.sin(math.radians(slope_deg))
+    np.testing.assert_allclose(pull[-1].sum(), weight_along, rtol=1e-2)
+    assert np.all(np.sign(pull[-1]) == np.sign(slope_deg))
+    # Creep bound: the steady-state slip needs a slip velocity, |V| ≲ ε s (ε = 5 mm/s): measured 0.42 mm/s down the
+    # 10° slope and 0.23 mm/s at −5°, below 1 mm/s over the last second.
+    speed = np.asarray(states.body_velocity[-200:, 0])
+    assert np.all(np.abs(speed) < 1e-3) and np.all(np.sign(speed) == -np.sign(slope_deg))
+
+
+def test_wheel_contact_is_bounded_and_continuous_through_reversing_travel():
+    params = rover.default_params("hit_lss1", 0.0, F64)
+    load, radius = 150.0, 0.14
+    travel = np.linspace(-0.01, 0.01, 2001)  # V_x [m/s] through 0 in 10 µm/s steps
+    contact = jax.jit(jax.vmap(jax.vmap(lambda rim, vx, vy: rover.wheel_contact(params, load, rim / radius, vx, vy),
+                                        in_axes=(None, 0, None)), in_axes=(0, None, None)))
+    rims = jnp.array([0.055, 0.005, 0.0, -0.005])  # r ω [m/s]
+    for lateral in (0.0, 0.003):
+        sweep = contact(rims, jnp.asarray(travel), lateral)
+        pull, torque, side = (np.asarray(x) for x in (sweep.drawbar_pull, sweep.soil_torque, sweep.lateral_force))
+        assert np.all(np.isfinite(pull)) and np.all(np.isfinite(torque)) and np.all(np.isfinite(side))
+        # Bounded by the soil's strength (measured ≤ 0.96 W, 0.16 W r).
+        assert np.abs(pull).max() < 1.2 * load and np.abs(side).max() < 1.2 * load
+        assert np.abs(torque).max() < 1.2 * load * radius
+        # Continuous: neighbouring samples 10 µm/s apart differ by ≤ 0.7 N and 0.09 N m (measured); the mirrored model
+        # jumped by > 100 N where r ω + V_x changed sign.
+        assert np.abs(np.diff(pull, axis=1)).max() < 2.0 and np.abs(np.diff(torque, axis=1)).max() < 0.3
+        assert np.abs(np.diff(side, axis=1)).max() < 2.0
+        # Driven forward while the centre slides slowly backwards: forward thrust, and the soil resists the spin.
+        backwards = travel <= 0.0
+        assert np.all(pull[:2, backwards] > 0.0) and np.all(torque[:2, backwards] > 0.0)
+        # The wheel turned about the vertical: (ω, V_x, V_y) → −(ω, V_x, V_y) mirrors every force.
+        mirrored = contact(-rims, jnp.asarray(-travel), -lateral)
+        np.testing.assert_allclose(np.asarray(mirrored.drawbar_pull), -pull, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(mirrored.soil_torque), -torque, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(mirrored.lateral_force), -side, atol=1e-9)
+    # At rest no force; a wheel rolling freely backwards meets resistance against its motion (+F_DP, −T).
+    single = jax.jit(lambda rim, vx: rover.wheel_contact(params, load, rim / radius, vx, 0.0))
+    at_rest = single(0.0, 0.0)
+    assert float(at_rest.drawbar_pull) == 0.0 and float(at_rest.soil_torque) == 0.0
+    for speed in (-0.05, -0.01):
+        rolling = single(speed, speed)
+        assert float(rolling.drawbar_pull) > 0.1 * load and float(rolling.soil_torque) < 0.0
+
+
+def test_driven_rover_pushed_backwards_and_reversing_drive_stay_bounded():
+    params = rover.default_params("hit_lss1", 0.0, F64)
+    loads = np.asarray(rover.wheel_loads(params, 0.0, 0.0))
+    # (i) Sliding back at 20 mm/s with the wheels driven forward at 55 mm/s: forward thrust while the centre moves
+    # backwards, then the rover drives forward.
+    start = rover.rest_state(dtype=F64)._replace(body_velocity=jnp.array([-0.02, 0.0, 0.0]))
+    states, output = record_steps(params, start, constant_speed_control(SPEED), RECORD_DT, RECORD_STEPS)
+    speed, pull = np.asarray(states.body_velocity[:, 0]), np.asarray(output.drawbar_pull)
+    assert np.all(np.isfinite(pull)) and np.all(np.abs(pull) < 1.2 * loads)
+    assert np.all(pull[speed < 0.0] > 0.0)
+    assert np.abs(np.asarray(states.body_velocity)).max() < 0.1 and speed[-1] > 0.045
+    # (ii) Rolling forward at 55 mm/s, the commands reversed: the rover brakes, travels back through V_x = 0 and
+    # settles at the mirror image of forward drive (the wheel model is symmetric under the turn about the vertical).
+    forward, forward_output = simulate_to(params, rover.rest_state(dtype=F64), constant_speed_control(SPEED),
+                                          RECORD_DT, 600)
+    states, output = record_steps(params, rover.rolling_state(params, SPEED, dtype=F64),
+                                  constant_speed_control(-SPEED), RECORD_DT, RECORD_STEPS)
+    pull = np.asarray(output.drawbar_pull)
+    assert np.all(np.isfinite(pull)) and np.all(np.abs(pull) < 1.2 * loads)
+    assert np.abs(np.asarray(states.body_velocity)).max() < 0.1
+    np.testing.assert_allclose(float(states.body_velocity[-1, 0]), -float(forward.body_velocity[0]), rtol=1e-3)
+    np.testing.assert_allclose(pull[-1], -np.asarray(forward_output.drawbar_pull), rtol=1e-2, atol=0.05)
+
+
 def radau_reference(params, state, control, horizon):
     def rhs(vector):
         return rover.state_to_vector(rover.state_derivative(params, rover.vector_to_state(vector), control))
@@ -343,9 +440,15 @@ def test_batched_closed_loops_over_soils_and_slopes_are_finite(closed_loops):
         assert speed[0] > speed[3] and speed[1] > speed[2]  # climbing is slower on either soil
     # IKC's pushing PDW climbs 10° on both soils; without its push the front wheels alone cannot climb HIT-LSS1
     # (they need F_DP/W = 0.22, the soil gives at most 0.20 at 137 N), and on LETE sand they climb at ≈ 70 % slip
-    # (the paper's VFC: 11.3 mm/s, 79 %).
+    # (the paper's VFC: 11.3 mm/s, 79 %). On HIT-LSS1 VFC's rover stalls with its front wheels spinning (s ≈ 0.94):
+    # sliding back, a forward-driven wheel meets the compaction resistance of backward travel as well (the contact's
+    # travel-direction blend), so it creeps within the blend's band, measured +3.3 mm/s (the mirrored model of before
+    # kept the forward geometry for r ω + V_x > 0 and let it slide back).
     assert np.all(closed_loops["ikc"]["speed"] > 0.02)
-    assert closed_loops["vfc"]["speed"][3] < 0.0 < closed_loops["vfc"]["speed"][2] < closed_loops["ikc"]["speed"][2]
+    assert abs(closed_loops["vfc"]["speed"][3]) < 5e-3  # 2.5 v_s
+    front_slip = np.asarray(closed_loops["vfc"]["record"].output.slip[3, WINDOW, :2]).mean()
+    assert front_slip > 0.8
+    assert 0.005 < closed_loops["vfc"]["speed"][2] < closed_loops["ikc"]["speed"][2]
     info = closed_loops["vfc"]["record"].info
     np.testing.assert_allclose(np.asarray(info.wheel_speed_command[:, -1, :2]), SPEED / 0.14, rtol=1e-12)
 

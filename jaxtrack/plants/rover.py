@@ -44,18 +44,39 @@ Wheel–soil contact (:func:`wheel_contact`). Each wheel centre moves with V = (
 frame, plus for the PDW the swing of the trailing wheel about the steering axis, −l₁ δ̇ along the wheel's y.
 In the wheel frame (V_x, V_y)::
 
-    σ = sign(r ω + V_x)                              travel direction (the Wong–Reece model is for forward travel)
-    s = clip(σ (r ω − V_x) / max(|r ω|, |V_x|, ε), −0.9, 1)   slip (Wong's driving and skidding forms joined)
-    β = arctan(V_y / √(V_x² + ε²))                   slip angle (opposes sliding for either travel direction)
-    (F_DP, T) = σ g_rest · wheel_forces(W_i, s, β)[drawbar pull, torque],  F_L = wheel_forces(...)[lateral force]
-    g_rest = tanh((V_x² + (r ω)²) / v_s²)
+    s = (r ω − V_x) / D,  D = max(|r ω|, |V_x|, ε)     slip (Wong's driving and skidding forms joined)
+    β = arctan(V_y / √(V_x² + ε²))                     slip angle (even in V_x)
+    F⁺ = wheel_forces(W_i, S(s), β),  F⁻ = wheel_forces(W_i, S(−s), β)   forward and reverse travel geometry
+    w = ½ (1 + tanh(V_x / v_s))                        weight of forward travel
+    F_DP = w F⁺_DP − (1 − w) F⁻_DP,  T = w F⁺_T − (1 − w) F⁻_T,  F_L = w F⁺_L + (1 − w) F⁻_L
 
-The steady-state Wong–Reece model gives a compaction resistance F_DP(s = 0) < 0 even at standstill; g_rest fades
-the longitudinal force and torque out below the speed scale v_s (``rest_velocity_scale``) so that a wheel at rest is
-not pushed (quadratically, so that the step's linearisation at rest sees no force slope either), and the mirror σ
-makes reversing wheels see the model of forward travel. ε (``slip_velocity_floor``) keeps s and β finite at rest.
-A wheel spinning against its travel (r ω ≈ −V_x ≠ 0) flips σ with s clipped at 1: F_DP changes sign there (a
-discontinuity of the mirrored model, outside the forward driving this plant is for).
+The steady-state Wong–Reece model is one of forward travel: the soil enters the contact ahead of the wheel (θ₁ on the
+leading side), so the compaction resistance −F_DP(s = 0) > 0 opposes V_x. A wheel travelling backwards is the same
+wheel turned about the vertical, (ω, V_x, V_y) → −(ω, V_x, V_y), whose forward slip is −s and whose F_DP, T and F_L
+all change sign (F⁻ above; with V_y also mirrored, F_L keeps its sign). Which geometry applies is set by the travel
+of the wheel centre, V_x, not by r ω + V_x; below the speed scale v_s (``rest_velocity_scale``) the direction is
+undetermined and the two are blended by w. Consequences, each checked in ``tests/test_rover.py``:
+
+* continuous in (ω, V_x, V_y) everywhere, through reversing travel and through a wheel spinning against its travel
+  (the earlier mirror σ = sign(r ω + V_x) with s clipped jumped by > 100 N where r ω + V_x changed sign);
+* odd under the turn about the vertical, so reverse driving is the mirror image of forward driving;
+* at V_x = 0 the compaction resistances of the two geometries cancel: a wheel at rest with s = 0 feels no force,
+  while the slip-dependent shear (the odd part, ½(F(S(s)) − F(S(−s)))) acts at rest and holds a rover parked on a
+  slope (the earlier fade tanh((V_x² + (r ω)²)/v_s²) of the whole longitudinal force left it without a holding force
+  and made F_DP chatter by ±130 N); beyond a few v_s it is the steady Wong–Reece wheel of forward (or reverse)
+  travel (1 − w = 2.5e-3 at 3 v_s, 6e-6 at 6 v_s, ≈ 1e-24 at the 55 mm/s of the experiments);
+* a wheel driven forward while its centre slides slowly backwards gives forward thrust (saturated shear plus the
+  compaction resistance of backward travel); a wheel rolling freely backwards meets resistance against its motion.
+  The first makes a rover whose front wheels spin at s ≈ 1 on a slope they cannot climb stall (V_x ≈ 0, within the
+  blend band) instead of sliding back: to slide back it would have to push the soil behind its wheels.
+
+ε (``slip_velocity_floor``) keeps s and β finite at rest: below ε both are linear in the velocities, i.e. the
+friction is viscous-like (F ≈ F'(0) (r ω − V_x)/ε), so a parked rover creeps at |V| ≈ ε s_hold (0.4 mm/s on a 10°
+slope of HIT-LSS1); the steady-state model has no shear-displacement memory that would stop it. S (:func:`_soft_clip_slip`)
+maps the slip C¹ into the model's range (−0.9, 1): the identity on [−0.8, 0.9] and an exponential approach to the
+bounds beyond (a hard clip's kink, next to the steep skidding branch near s = −0.9, stalls Newton's method).
+Non-smooth points left: D's max (a kink where |V_x| = ε > |r ω| and where the larger of |r ω|, |V_x| changes; where
+r ω and V_x share their sign this is Wong's C¹ join at s = 0), the joins of S (C¹), and terramechanics' own.
 
 Loads (:func:`wheel_loads`): static balance on the slope with the centre of mass at height h (``cg_height``)
 above the ground plane, contacts under the wheel centres (front (a, ±d), PDW (−l₂ − l₁ cos δ, −l₁ sin δ)):
@@ -70,18 +91,29 @@ Integrator (:func:`step`)
 The wheel spin is stiff: the soil's torque–speed slope c = ∂T/∂ω ≈ 58 N m s (front wheel on HIT-LSS1 at
 51 mm/s: ∂T/∂s ≈ 25 N m times ∂s/∂ω = (1 − s)²r/V; 14 N m s at the PDW) and the speed loop's K_p = 50 N m s
 meet I_w = 0.05 kg m², a time constant I_w/(K_p + c) ≈ 0.5 ms; the body mode m/Σ ∂F_DP/∂V (≈ 3100 N s/m per front
-wheel) is ≈ 5 ms. One step of length h is
+wheel) is ≈ 5 ms. Near rest the laws get steeper still (∂F_DP/∂V ≈ F'(0)/ε ≈ 4e4 N s/m per wheel) and saturate, like
+Coulomb friction. One step of length h is
 
 1. steering: exact solution of the first-order lag over h, its change limited to ± δ̇_max h (δ⁺), average rate
    δ̇ = (δ⁺ − δ)/h, geometry at δ_mid = (δ + δ⁺)/2; loads from the static balance at (ψ, δ_mid), held over the step;
-2. fast states z = (u, v, ω_z, ω_0..2, ξ_0..2): linearly implicit (Rosenbrock–)Euler
-   z⁺ = z + h (I − h ∂f/∂z)⁻¹ f(z), exact Jacobian by forward mode through the wheel model (whose entry-angle
-   solve is differentiated implicitly); L-stable for the stiff linearised modes;
+2. fast states z = (u, v, ω_z, ω_0..2, ξ_0..2): backward Euler, z⁺ = z + h f(z⁺), the root of
+   r(z⁺) = z⁺ − z − h f(z⁺) found by Newton's method (:func:`_newton`) from z⁺ = z, whose first correction is the
+   linearly implicit Euler step z + h (I − h ∂f/∂z)⁻¹ f(z) used before. The exact Jacobian comes from forward mode,
+   3 tangents per wheel through the wheel model (its entry-angle solve differentiated implicitly) and the chain rule
+   for the rest (:func:`_linearise_step`). A backtracking line search on ½‖r/tol‖² (Armijo, quadratic
+   interpolation; Dennis & Schnabel 1983, §6.3) globalises it; it stops when an accepted correction is below the
+   tolerances (``_CORRECTION_TOLERANCE``, float32 scale; float64 × 4e-5), at most ``NEWTON_TRIPS`` = 8 linearisations
+   (a ``lax.while_loop``; typically 1–3 in the experiments). Not converged, it returns its best point, or the
+   linearly implicit step if no correction was accepted. For a dissipative (monotone) friction law backward Euler
+   has one solution, without the overshoot of a single linearisation on a saturating law (the chattering at rest);
+   it is L-stable and first order;
 3. pose with the new velocities at the mid-step heading, wheel angles with the new wheel speeds.
 
-The wheel forces reported for the step are the linearisation at the end of the step, F(z) + ∂F/∂z (z⁺ − z): the
-forces the implicit step actually applied. The scheme is first order (``tests/test_rover.py`` compares it with
-SciPy's Radau on :func:`state_derivative`).
+The step is differentiable: ``jax.lax.custom_root`` gives z⁺ the implicit-function derivative
+dz⁺ = (I − h ∂f/∂z)⁻¹ (dz + h ∂f/∂p dp) at the root (the iterations are not differentiated), and the reported contact
+(the forces of the implicit step, F(z⁺), taken from the last Newton linearisation) carries the derivatives of F at z⁺
+(``_contact_at``, a ``custom_jvp``), forward and reverse mode (checked against finite differences). The scheme is
+first order (``tests/test_rover.py`` compares it with SciPy's Radau on :func:`state_derivative`).
 
 Values the paper does not give (chosen here, :func:`default_params`)
 ---------------------------------------------------------------------
@@ -100,12 +132,15 @@ Values the paper does not give (chosen here, :func:`default_params`)
   realistic asymmetry that makes IKC produce a lateral force on a straight path (the symmetric model has none).
 * ε = 5e-3 m/s, v_s = 2e-3 m/s (≪ the 55 mm/s of the experiments; β is 0.4 % low at 55 mm/s); g = 9.81 m/s².
   Below ε the lateral force is viscous-like (F_L ∝ V_y/ε), which keeps a wheel swung sideways at standstill from
-  kicking the body through the saturated, rate-independent lateral law.
+  kicking the body through the saturated, rate-independent lateral law. v_s is the width of the travel-direction
+  blend: narrower makes the reversal of the compaction resistance steeper (≈ 2R/(4 v_s) ≈ 1.4e4 N s/m per front
+  wheel on HIT-LSS1) for the step's Newton solve, wider lets a stalled rover creep faster.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple
 
@@ -117,7 +152,7 @@ from jaxtrack import terramechanics as tm
 from jaxtrack.errors import ParameterError, check_ranges, fill_defaults
 
 NUM_WHEELS = 3
-FAST_STATES = 9  # (u, v, ω_z, ω_0..2, ξ_0..2): the linearly implicit block of the stepper
+FAST_STATES = 9  # (u, v, ω_z, ω_0..2, ξ_0..2): the backward-Euler block of the stepper
 
 
 class RoverParams(NamedTuple):
@@ -136,7 +171,8 @@ class RoverParams(NamedTuple):
       steer_offset: [rad], zero error of the steering (the servo holds δ = δ_c + offset).
       slope: α [rad], ground inclination, rising along +X.
       gravity: g [m/s²].
-      slip_velocity_floor: ε [m/s]; rest_velocity_scale: v_s [m/s] (module docstring).
+      slip_velocity_floor: ε [m/s], floor of the slip and slip-angle denominators; rest_velocity_scale: v_s [m/s],
+        width of the contact's forward/reverse travel blend (module docstring).
     """
 
     soil: tm.SoilParams
@@ -203,7 +239,8 @@ class RoverOutput(NamedTuple):
       lateral_force: (3,) [N] F_L,i along each wheel's left (soil force; opposes lateral sliding).
       soil_torque: (3,) [N m] soil resistance torque T_i about each axle.
       motor_torque: (3,) [N m] τ_i after saturation.
-      slip: (3,) [-] s_i; slip_angle: (3,) [rad] β_i; sinkage: (3,) [m]; load: (3,) [N] W_i.
+      slip: (3,) [-] s_i along the travel (the two geometries' S(±s) blended, module docstring); slip_angle: (3,)
+        [rad] β_i; sinkage: (3,) [m]; load: (3,) [N] W_i.
       internal_force: () [N] f_in of eq. (4) at the PDW; internal_torque: () [N m] T_in of eq. (4).
       specific_force: (2,) [m/s²] (u̇ − v ω_z, v̇ + u ω_z), body-frame acceleration of C.
     """
@@ -409,36 +446,63 @@ class WheelContact(NamedTuple):
     sinkage: jax.Array
 
 
+SLIP_BOUNDS = (-0.9, 1.0)  # the wheel model's slip range (terramechanics.SLIP_RANGE)
+SLIP_SOFT_BAND = 0.1  # [-] width of the exponential approach to each bound
+
+
+def _soft_clip_slip(slip):
+    """Slip [-] mapped C¹ into the wheel model's range (−0.9, 1): the identity on [−0.8, 0.9], an exponential approach
+    to each bound within ``SLIP_SOFT_BAND`` of it (a hard clip's kink stalls the step's Newton iteration where the
+    skidding force is steep, near s = −0.9). Changes only slips beyond −0.8 and 0.9."""
+    low, high = SLIP_BOUNDS
+    band = SLIP_SOFT_BAND
+    lower_join, upper_join = low + band, high - band
+    below = slip < lower_join
+    above = slip > upper_join
+    lower = low + band * jnp.exp((jnp.where(below, slip, lower_join) - lower_join) / band)
+    upper = high - band * jnp.exp((upper_join - jnp.where(above, slip, upper_join)) / band)
+    return jnp.where(below, lower, jnp.where(above, upper, slip))
+
+
 def wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity, lateral_velocity) -> WheelContact:
-    """Forces of one wheel on the soil from its spin and its centre's velocity (module docstring).
+    """Forces of one wheel on the soil from its spin and its centre's velocity (module docstring, Wheel–soil contact).
+
+    The steady-state Wong–Reece wheel of :func:`jaxtrack.terramechanics.wheel_forces` is evaluated twice, for the
+    contact geometry of forward travel at the slip s and for that of reverse travel (the wheel turned about the
+    vertical: slip −s, forces mirrored), and the two are blended by the travel direction,
+    w = ½ (1 + tanh(V_x / v_s)). Continuous in (ω, V_x, V_y) everywhere, including rest, reversing travel and a
+    wheel spinning against its travel.
 
     Args:
-      params: :class:`RoverParams` (soil, wheel size, regularisation).
+      params: :class:`RoverParams` (soil, wheel size, regularisation ε and v_s).
       load: W [N], scalar. wheel_speed: ω [rad/s], scalar.
       longitudinal_velocity, lateral_velocity: V_x, V_y [m/s], the wheel centre's velocity in the wheel frame.
 
     Returns:
-      :class:`WheelContact` from :func:`jaxtrack.terramechanics.wheel_forces`, mirrored for reverse travel and
-      faded out at rest.
+      :class:`WheelContact`; slip and sinkage are the blend of the two geometries' values (slip in the travel
+      direction: positive drives the wheel along its travel).
     """
     floor = params.slip_velocity_floor
     rim_speed = params.wheel_radius * wheel_speed
-    direction = jnp.where(rim_speed + longitudinal_velocity >= 0, 1.0, -1.0)
     denominator = jnp.maximum(jnp.maximum(jnp.abs(rim_speed), jnp.abs(longitudinal_velocity)), floor)
-    slip = jnp.clip(direction * (rim_speed - longitudinal_velocity) / denominator, -0.9, 1.0)
+    slip = (rim_speed - longitudinal_velocity) / denominator  # forward-travel slip; reverse travel sees −s
+    slips = _soft_clip_slip(jnp.stack([slip, -slip]))
     # No clip on β (arctan bounds it by π/2): a clipped plateau would hide the lateral stiffness from the step's
-    # Jacobian. |β| > 1 rad extrapolates Ishigami's model (it is fitted for moderate slip angles).
+    # Jacobian. |β| > 1 rad extrapolates Ishigami's model (it is fitted for moderate slip angles). β is even in V_x,
+    # so both geometries see the same β (F_L is unchanged by the turn about the vertical, see the docstring).
     slip_angle = jnp.arctan(lateral_velocity / jnp.sqrt(longitudinal_velocity**2 + floor**2))
     wheel = tm.WheelParams(params.wheel_radius, params.wheel_width)
-    forces = tm.wheel_forces(params.soil, wheel, load, slip, slip_angle)
-    moving = jnp.tanh((longitudinal_velocity**2 + rim_speed**2) / params.rest_velocity_scale**2)
+    forces = jax.vmap(lambda s: tm.wheel_forces(params.soil, wheel, load, s, slip_angle))(slips)
+    forward = 0.5 * (1.0 + jnp.tanh(longitudinal_velocity / params.rest_velocity_scale))
+    weights = jnp.stack([forward, 1.0 - forward])
+    mirror = jnp.stack([forward, forward - 1.0])  # the reverse geometry's F_DP and T point the other way
     return WheelContact(
-        drawbar_pull=direction * moving * forces.drawbar_pull,
-        lateral_force=forces.lateral_force,
-        soil_torque=direction * moving * forces.torque,
-        slip=slip,
+        drawbar_pull=mirror @ forces.drawbar_pull,
+        lateral_force=weights @ forces.lateral_force,
+        soil_torque=mirror @ forces.torque,
+        slip=weights @ slips,
         slip_angle=slip_angle,
-        sinkage=forces.sinkage,
+        sinkage=weights @ forces.sinkage,
     )
 
 
@@ -488,24 +552,43 @@ class _Frozen(NamedTuple):
     command: jax.Array
 
 
-def _fast_rhs(params: RoverParams, frozen: _Frozen, fast):
-    """d/dt of the fast states z (9,) and the wheel forces (9,) = (F_DP (3), F_L (3), T (3)) plus contacts."""
-    velocity, wheel_speed, integral = fast[0:3], fast[3:6], fast[6:9]
+def _wheel_kinematics(params: RoverParams, frozen: _Frozen, fast):
+    """(3, 3) [rad/s, m/s, m/s]: each wheel's (ω, V_x, V_y), its spin and its centre's velocity in its wheel frame;
+    affine in the fast states z (9,)."""
+    velocity, wheel_speed = fast[0:3], fast[3:6]
     u, v, yaw_rate = velocity[0], velocity[1], velocity[2]
     positions = wheel_positions(params, frozen.steer_angle)
-    headings = jnp.stack([jnp.zeros_like(frozen.steer_angle), jnp.zeros_like(frozen.steer_angle), frozen.steer_angle])
-    cos_h, sin_h = jnp.cos(headings), jnp.sin(headings)
+    cos_h, sin_h = _wheel_headings(frozen)
     body_vx = u - yaw_rate * positions[:, 1]
     body_vy = v + yaw_rate * positions[:, 0]
     longitudinal = cos_h * body_vx + sin_h * body_vy
     swing = jnp.stack([0.0, 0.0, -params.caster_offset]).astype(fast.dtype) * frozen.steer_rate
     lateral = -sin_h * body_vx + cos_h * body_vy + swing
+    return jnp.stack([wheel_speed, longitudinal, lateral], axis=-1)
 
-    contact = jax.vmap(wheel_contact, in_axes=(None, 0, 0, 0, 0))(
-        params, frozen.loads, wheel_speed, longitudinal, lateral
-    )
-    force_x = contact.drawbar_pull * cos_h - contact.lateral_force * sin_h
-    force_y = contact.drawbar_pull * sin_h + contact.lateral_force * cos_h
+
+def _wheel_headings(frozen: _Frozen):
+    zero = jnp.zeros_like(frozen.steer_angle)
+    headings = jnp.stack([zero, zero, frozen.steer_angle])
+    return jnp.cos(headings), jnp.sin(headings)
+
+
+def _contact_vector(params: RoverParams, load, kinematics):
+    """One wheel's (F_DP, F_L, T, slip, slip angle, sinkage) (6,) from its (ω, V_x, V_y) (3,)."""
+    contact = wheel_contact(params, load, kinematics[0], kinematics[1], kinematics[2])
+    return jnp.stack(list(contact[:3]) + list(contact[3:]))
+
+
+def _fast_rates(params: RoverParams, frozen: _Frozen, fast, wheel_forces):
+    """d/dt of the fast states z (9,) given the wheel forces (3, 3) [N, N, N m] (rows: wheels; F_DP, F_L, T), and the
+    motor torques (3,)."""
+    velocity, wheel_speed, integral = fast[0:3], fast[3:6], fast[6:9]
+    u, v, yaw_rate = velocity[0], velocity[1], velocity[2]
+    drawbar_pull, lateral_force, soil_torque = wheel_forces[:, 0], wheel_forces[:, 1], wheel_forces[:, 2]
+    positions = wheel_positions(params, frozen.steer_angle)
+    cos_h, sin_h = _wheel_headings(frozen)
+    force_x = drawbar_pull * cos_h - lateral_force * sin_h
+    force_y = drawbar_pull * sin_h + lateral_force * cos_h
     gravity = in_plane_gravity(params, frozen.heading)
     moment = jnp.sum(positions[:, 0] * force_y - positions[:, 1] * force_x)
     acceleration = jnp.stack(
@@ -516,13 +599,19 @@ def _fast_rhs(params: RoverParams, frozen: _Frozen, fast):
         ]
     )
     torque, unsaturated = motor_torque(params, frozen.command, wheel_speed, integral)
-    spin = (torque - contact.soil_torque) / params.wheel_inertia
+    spin = (torque - soil_torque) / params.wheel_inertia
     error = frozen.command - wheel_speed
     winding_up = (jnp.abs(unsaturated) > params.motor_torque_limit) & (jnp.sign(error) == jnp.sign(unsaturated))
     integral_rate = jnp.where(winding_up, 0.0, error)
-    rate = jnp.concatenate([acceleration, spin, integral_rate])
-    forces = jnp.concatenate([contact.drawbar_pull, contact.lateral_force, contact.soil_torque])
-    return rate, (forces, contact, torque)
+    return jnp.concatenate([acceleration, spin, integral_rate]), torque
+
+
+def _fast_rhs(params: RoverParams, frozen: _Frozen, fast):
+    """d/dt of the fast states z (9,) and the wheel forces (9,) = (F_DP (3), F_L (3), T (3)) plus contacts."""
+    contact = jax.vmap(_contact_vector, in_axes=(None, 0, 0))(params, frozen.loads, _wheel_kinematics(params, frozen, fast))
+    rate, torque = _fast_rates(params, frozen, fast, contact[:, :3])
+    record = WheelContact(*(contact[:, k] for k in range(6)))
+    return rate, (contact[:, :3].T.reshape(-1), record, torque)
 
 
 def _steer_target(params: RoverParams, control: RoverControl):
@@ -564,6 +653,172 @@ def state_derivative(params: RoverParams, state: RoverState, control: RoverContr
 # --------------------------------------------------------------------------------------------------------------
 # Discrete stepper
 
+# Tolerances on the Newton corrections of (u, v, ω_z, ω_0..2, ξ_0..2) [m/s, m/s, rad/s, rad/s, rad] in float32 (a few
+# hundred ulps of the forces' rounding, far below the step's own error); float64 uses them times √(eps64/eps32)
+# ≈ 4.3e-5. The line search weights the residual by the float32 values.
+_CORRECTION_TOLERANCE = np.array([1e-6, 1e-6, 1e-5, 1e-5, 1e-5, 1e-5, 1e-7, 1e-7, 1e-7])
+NEWTON_TRIPS = 8  # the most residual-and-Jacobian evaluations of one step's Newton solve
+
+
+class _StepContact(NamedTuple):
+    """The contact a step reports: forces (9,) = (F_DP, F_L, T) of the three wheels, slip, slip_angle, sinkage and
+    motor_torque (3,) each."""
+
+    forces: jax.Array
+    slip: jax.Array
+    slip_angle: jax.Array
+    sinkage: jax.Array
+    motor_torque: jax.Array
+
+
+def _step_contact(params: RoverParams, frozen: _Frozen, fast) -> _StepContact:
+    _, (forces, contact, torque) = _fast_rhs(params, frozen, fast)
+    return _StepContact(forces, contact.slip, contact.slip_angle, contact.sinkage, torque)
+
+
+class _NewtonCarry(NamedTuple):
+    point: jax.Array  # the best accepted point
+    merit: jax.Array  # ½‖r/tol‖² there
+    direction: jax.Array  # the Newton correction from it
+    contact: _StepContact  # its contact
+    next_contact: _StepContact  # the contact linearised to point + direction
+    first_step: jax.Array  # guess + the first correction: the linearly implicit Euler step
+    first_contact: _StepContact  # the contact linearised there
+    accepted: jax.Array  # how many trial points were accepted (the guess included)
+    length: jax.Array  # the step length of the next trial
+    trips: jax.Array
+    converged: jax.Array
+
+
+def _newton(linearise, guess) -> _NewtonCarry:
+    """Backward-Euler root by Newton's method with a backtracking line search; ``linearise(z)`` returns the residual,
+    its Jacobian, the contact and the contact's Jacobian at z (:func:`_linearise_step`).
+
+    Each trip linearises at one trial point and takes the Newton correction there; trip 0 evaluates ``guess`` (the
+    previous state), so the first correction is the linearly implicit Euler step. A trial is accepted if the weighted
+    merit ½‖r/tol‖² fell by the Armijo factor (1 − 2·10⁻⁴ λ); the next trial is then the full correction from it,
+    otherwise λ shrinks to the minimiser of the interpolating quadratic, kept in [0.01 λ, 0.5 λ]. The loop (a
+    ``lax.while_loop``: ``custom_root`` differentiates the root, not the iterations) stops once an accepted point's
+    correction is within the tolerances — the returned point and contact then include that last correction
+    (linearised contact; the error is quadratic in the correction) — or after ``NEWTON_TRIPS`` trips, returning the
+    best accepted point, or the linearly implicit step if no correction was accepted (rather than standing still).
+    """
+    dtype = guess.dtype
+    scale = jnp.asarray(_CORRECTION_TOLERANCE, dtype)
+    tolerance = scale * jnp.sqrt(jnp.finfo(dtype).eps / jnp.finfo(jnp.float32).eps).astype(dtype)
+
+    def evaluate(point):
+        value, jacobian, contact, contact_jacobian = linearise(point)
+        direction = -jnp.linalg.solve(jacobian, value)
+        next_contact = jax.tree.map(lambda c, j: c + j @ direction, contact, contact_jacobian)
+        return jnp.sum((value / scale) ** 2), direction, contact, next_contact
+
+    contact_zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(evaluate, guess)[2])
+    zero = jnp.zeros((), dtype)
+    start = _NewtonCarry(guess, jnp.asarray(jnp.inf, dtype), jnp.zeros_like(guess), contact_zeros, contact_zeros,
+                         guess, contact_zeros, jnp.zeros((), jnp.int32), zero, jnp.zeros((), jnp.int32),
+                         jnp.zeros((), bool))
+
+    def unfinished(carry):
+        return (~carry.converged) & (carry.trips < NEWTON_TRIPS)
+
+    def trip(carry):
+        trial = carry.point + carry.length * carry.direction
+        merit, direction, contact, next_contact = evaluate(trial)
+        accept = merit <= (1.0 - 2e-4 * carry.length) * carry.merit  # False for NaN
+        # Rejected: the minimiser of the quadratic through g(0) = m, g'(0) = −2m (Newton direction) and g(λ), kept in
+        # [0.01 λ, 0.5 λ] (Dennis & Schnabel, Numerical Methods for Unconstrained Optimization, §6.3.2).
+        quadratic = carry.merit * carry.length**2 / (merit - carry.merit + 2.0 * carry.merit * carry.length)
+        shorter = jnp.clip(jnp.where(jnp.isfinite(quadratic), quadratic, 0.0), 0.01 * carry.length, 0.5 * carry.length)
+
+        def pick(new, old):
+            return jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)
+
+        first = carry.trips == 0
+        return _NewtonCarry(
+            point=pick(trial, carry.point),
+            merit=pick(merit, carry.merit),
+            direction=pick(direction, carry.direction),
+            contact=pick(contact, carry.contact),
+            next_contact=pick(next_contact, carry.next_contact),
+            first_step=jnp.where(first, trial + direction, carry.first_step),
+            first_contact=jax.tree.map(lambda a, b: jnp.where(first, a, b), next_contact, carry.first_contact),
+            accepted=carry.accepted + accept.astype(jnp.int32),
+            length=jnp.where(accept, jnp.ones((), dtype), shorter),
+            trips=carry.trips + 1,
+            converged=accept & jnp.all(jnp.abs(direction) <= tolerance),
+        )
+
+    final = jax.lax.while_loop(unfinished, trip, start)
+    # Converged: the last correction applied. Not converged but some correction accepted: the best point. None
+    # accepted (the guess is still the best): the linearly implicit Euler step rather than standing still.
+    stuck = final.accepted <= 1
+    point = jnp.where(final.converged, final.point + final.direction, jnp.where(stuck, final.first_step, final.point))
+
+    def choose(converged, stuck_value, best):
+        return jnp.where(final.converged, converged, jnp.where(stuck, stuck_value, best))
+
+    contact = jax.tree.map(choose, final.next_contact, final.first_contact, final.contact)
+    return final._replace(point=point, contact=contact)
+
+
+def _dense_tangent_solve(linear, rhs):
+    """Solve linear(x) = rhs for the 9 fast states with the dense matrix I − h ∂f/∂z at the root."""
+    return jnp.linalg.solve(jax.jacfwd(linear)(jnp.zeros_like(rhs)), rhs)
+
+
+@jax.custom_jvp
+def _contact_at(params: RoverParams, frozen: _Frozen, fast, solved: _StepContact) -> _StepContact:
+    """The contact at the step's end ``fast``: the value ``solved`` by the Newton solve (no extra evaluation), the
+    derivatives of :func:`_step_contact` there (``solved``'s own tangent is ignored)."""
+    del params, frozen, fast
+    return solved
+
+
+@_contact_at.defjvp
+def _contact_at_jvp(primals, tangents):
+    params, frozen, fast, solved = primals
+    params_dot, frozen_dot, fast_dot, _ = tangents
+    _, contact_dot = jax.jvp(_step_contact, (params, frozen, fast), (params_dot, frozen_dot, fast_dot))
+    return solved, contact_dot
+
+
+def _linearise_step(params: RoverParams, frozen: _Frozen, fast, dt, point):
+    """Backward-Euler residual r = z − z₀ − h f(z) at ``point`` z, its Jacobian I − h ∂f/∂z, the step contact and its
+    Jacobian (9 columns each). Each wheel's contact depends on z only through that wheel's (ω, V_x, V_y), affine in z,
+    so the wheel model is differentiated (forward mode) along 3 tangents per wheel and the chain rule assembles the
+    rest: a third of the wheel-model tangents of a plain ``jacfwd`` of the residual, the same Jacobian."""
+
+    def kinematics_of(z):
+        return _wheel_kinematics(params, frozen, z)
+
+    def wheel_of(load, kinematics):
+        contact = _contact_vector(params, load, kinematics)
+        return contact, contact
+
+    def rates_of(z, wheel_forces):
+        rates = _fast_rates(params, frozen, z, wheel_forces)
+        return rates, rates
+
+    kinematics = kinematics_of(point)
+    kinematics_z = jax.jacfwd(kinematics_of)(point)  # (3, 3, 9)
+    wheel_k, wheel = jax.vmap(jax.jacfwd(wheel_of, argnums=1, has_aux=True))(frozen.loads, kinematics)  # (3, 6, 3)
+    wheel_z = jnp.einsum("wok,wkz->woz", wheel_k, kinematics_z)  # (3, 6, 9)
+    ((rate_z, rate_f), (torque_z, torque_f)), (rate, torque) = jax.jacfwd(
+        rates_of, argnums=(0, 1), has_aux=True
+    )(point, wheel[:, :3])
+    forces_z = wheel_z[:, :3]
+    rate_jacobian = rate_z + jnp.einsum("iwk,wkz->iz", rate_f, forces_z)
+    torque_jacobian = torque_z + jnp.einsum("iwk,wkz->iz", torque_f, forces_z)
+    value = point - fast - dt * rate
+    jacobian = jnp.eye(FAST_STATES, dtype=point.dtype) - dt * rate_jacobian
+    contact = _StepContact(wheel[:, :3].T.reshape(-1), wheel[:, 3], wheel[:, 4], wheel[:, 5], torque)
+    contact_jacobian = _StepContact(
+        jnp.transpose(forces_z, (1, 0, 2)).reshape(3 * NUM_WHEELS, FAST_STATES),
+        wheel_z[:, 3], wheel_z[:, 4], wheel_z[:, 5], torque_jacobian,
+    )
+    return value, jacobian, contact, contact_jacobian
+
 
 def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> tuple[RoverState, RoverOutput]:
     """Advance one rover by one sub-step ``dt`` [s] under zero-order-hold commands (module docstring, Integrator).
@@ -585,16 +840,17 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
     heading = state.pose[2]
     frozen = _Frozen(wheel_loads(params, heading, steer_mid), steer_mid, steer_rate, heading, control.wheel_speed)
 
-    def rhs(fast):
-        rate, (forces, contact, torque) = _fast_rhs(params, frozen, fast)
-        return (rate, forces), (rate, forces, contact, torque)
-
-    # One forward-mode pass: the primal (returned as aux) is evaluated once, the 9 tangents are batched.
     fast = _fast_vector(state)
-    (jacobian, force_jacobian), (rate, forces, contact, torque) = jax.jacfwd(rhs, has_aux=True)(fast)
-    increment = dt * jnp.linalg.solve(jnp.eye(FAST_STATES, dtype=dtype) - dt * jacobian, rate)
-    new_fast = fast + increment
-    applied = forces + force_jacobian @ increment  # the forces the linearly implicit step applied
+
+    def residual(new_fast):
+        return new_fast - fast - dt * _fast_rhs(params, frozen, new_fast)[0]
+
+    def solve(_, guess):
+        final = _newton(functools.partial(_linearise_step, params, frozen, fast, dt), guess)
+        return final.point, final.contact
+
+    new_fast, solved = jax.lax.custom_root(residual, fast, solve, _dense_tangent_solve, has_aux=True)
+    end = _contact_at(params, frozen, new_fast, solved)
 
     velocity, wheel_speed, integral = new_fast[0:3], new_fast[3:6], new_fast[6:9]
     mid_heading = heading + 0.5 * dt * velocity[2]
@@ -604,7 +860,7 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
     )
     new_state = RoverState(pose, velocity, wheel_speed, state.wheel_angle + dt * wheel_speed, steer, integral)
 
-    drawbar_pull, lateral_force, soil_torque = applied[0:3], applied[3:6], applied[6:9]
+    drawbar_pull, lateral_force, soil_torque = end.forces[0:3], end.forces[3:6], end.forces[6:9]
     internal_force, internal_torque = internal_force_torque(params, drawbar_pull[2], lateral_force[2], steer_mid)
     body_rate = (velocity - state.body_velocity) / dt
     specific_force = jnp.stack(
@@ -614,10 +870,10 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
         drawbar_pull=drawbar_pull,
         lateral_force=lateral_force,
         soil_torque=soil_torque,
-        motor_torque=torque,
-        slip=contact.slip,
-        slip_angle=contact.slip_angle,
-        sinkage=contact.sinkage,
+        motor_torque=end.motor_torque,
+        slip=end.slip,
+        slip_angle=end.slip_angle,
+        sinkage=end.sinkage,
         load=frozen.loads,
         internal_force=internal_force,
         internal_torque=internal_torque,
