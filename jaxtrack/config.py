@@ -170,7 +170,7 @@ ROVER_SCHEMA: dict[str, dict[str, Field]] = {
         "steer_offset": _f(0.0, "rad", -0.5, 0.5, "zero error of the steering (the servo holds command + offset)"),
         "gravity": _f(9.81, "m/s^2", 0.1, 100.0, "g"),
         "slip_velocity_floor": _f(5e-3, "m/s", 1e-7, 1.0, "epsilon of the slip and slip-angle denominators"),
-        "rest_velocity_scale": _f(2e-3, "m/s", 1e-7, 1.0, "v_s below which the longitudinal soil force fades out"),
+        "rest_velocity_scale": _f(2e-3, "m/s", 1e-7, 1.0, "v_s, the travel-direction blend width tanh(V_x/v_s) of the wheel model"),
     },
     "terrain": {
         "soil": _choice("hit_lss1", sorted(SOILS), "soil preset (jaxtrack.terramechanics.SOILS) under all wheels"),

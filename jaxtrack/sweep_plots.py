@@ -93,7 +93,7 @@ def sweep_figures(table: dict, parameters: dict, metric_names: list[str], out: P
                         transform=ax.get_xaxis_transform(), label="diverged")
                 ax.legend(fontsize=7)
             if labels:
-                ax.set_xticks(range(len(labels)), labels, fontsize=8)
+                ax.set_xticks(range(len(labels)), labels, fontsize=8, rotation=30, ha="right")
             ax.set(xlabel=path, ylabel=name)
         paths.append(_save(fig, out / f"vs_{path}.png"))
 
@@ -126,7 +126,7 @@ def sweep_figures(table: dict, parameters: dict, metric_names: list[str], out: P
             mesh = ax.pcolormesh(edges_x, edges_y, image, shading="flat", cmap="viridis", **limits)
             fig.colorbar(mesh, ax=ax)
             if labels_x:
-                ax.set_xticks(range(len(labels_x)), labels_x, fontsize=8)
+                ax.set_xticks(range(len(labels_x)), labels_x, fontsize=8, rotation=30, ha="right")
             if labels_y:
                 ax.set_yticks(range(len(labels_y)), labels_y, fontsize=8)
             ax.set(xlabel=path_x, ylabel=path_y)
