@@ -589,6 +589,19 @@ def _keys(batch: int, seed: int = 0):
     return jax.device_put(keys, jax.local_devices()[0]), 1
 
 
+def _single_device_keys(batch: int, seed: int = 0):
+    """Per-rollout keys of the rover rows, on one device.
+
+    Not sharded: the rover program sharded over the two host devices hung at batch 1024 (twice, 0 % CPU, every
+    thread waiting in the XLA:CPU runtime; cause not identified: its nested ``while_loop`` s, whose batched
+    predicates span the devices, are a suspect). ``jaxtrack sweep`` runs single-device blocks and is not affected.
+    """
+    import jax
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+    return jax.device_put(keys, jax.local_devices()[0]), 1
+
+
 def measure_function(fn, args, batch: int, steps: int, devices: int, mode: str, loop: str) -> dict:
     """Compile ``fn`` (jitted) on ``args`` and time it; a result row like :func:`measure_jax`'s."""
     import jax
@@ -744,7 +757,7 @@ def run_rover(settings: Settings, log=None) -> list[dict]:
     built = build_experiment(ROVER_CONFIG, settings.dtype)
     rows = []
     for batch in settings.batches:
-        keys, devices = _keys(batch)
+        keys, devices = _single_device_keys(batch)
         log(f"rover: jax forward, batch {batch}, {settings.steps} steps")
         forward, _ = measure_function(rover_forward_function(built, settings.steps), (keys,), batch, settings.steps,
                                       devices, "forward", "rover")
@@ -977,7 +990,8 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"jaxtrack bench: {machine['processor']}, {machine['cpu_affinity'] or machine['cpu_count']} cores, "
         f"{machine['device_count']} {machine['backend']} device(s), jax {machine['jax']}, {settings.dtype}, "
-        f"{settings.steps} control steps (T = {CONTROL_PERIOD * 1e3:g} ms, {SUBSTEPS} sub-steps) per rollout"
+        f"{settings.steps} control steps per rollout (tracked loops: T = {CONTROL_PERIOD * 1e3:g} ms, {SUBSTEPS} "
+        "sub-steps; rover: experiments/pdw_task1.toml's period and sub-steps)"
         + (f"; CPU {100 * busy:.0f}% busy before the start" if busy is not None else "")
     )
     print(_format_table(report["results"]))
