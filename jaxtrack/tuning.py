@@ -100,6 +100,7 @@ class LoopKind:
         in a tune config's [distribution].
       terrain_ranges: allowed (low, high) of each of them.
       terrain_paths: path of each of them in the plant parameters (empty: each name is a top-level field).
+      tracking_unit: unit of the tracking term (for logs).
       noise_fields: sensor-parameter fields scaled by the noise scale.
       rollout_terms: (Record of one rollout) -> :class:`RolloutTerms`.
       with_initial_speed: (plant params, plant state, forward speed ()) -> plant state moving at that speed.
@@ -119,6 +120,7 @@ class LoopKind:
     metrics: Callable
     diverged: Callable
     terrain_paths: tuple[tuple[str, ...], ...] = ()
+    tracking_unit: str = "m"
 
     def terrain_path(self, field: str) -> tuple[str, ...]:
         """Path of the drawable plant parameter ``field`` in the plant parameters."""
@@ -310,6 +312,7 @@ ROVER = register(
         with_gradient_treatment=_rover_gradient_treatment,
         metrics=_rover_metrics,
         diverged=_rover_diverged,
+        tracking_unit="N + N m",
     )
 )
 

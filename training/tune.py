@@ -560,7 +560,8 @@ def optimise(setup: Setup, out: Path, *, resume: bool, progress=_stderr, warn=No
             log.write(json.dumps(record) + "\n")
             log.flush()
             progress(f"tune {step:5d}/{total}  loss {info['loss']:.6g}  |grad| {info['grad_norm']:.3g}  "
-                     f"lr {record['learning_rate']:.3g}  tracking {info['tracking']:.4g} m  {step_wall:.2f} s"
+                     f"lr {record['learning_rate']:.3g}  tracking {info['tracking']:.4g} "
+                     f"{setup.kind.tracking_unit}  {step_wall:.2f} s"
                      + ("" if info["finite"] else "  (non-finite: update skipped)"))
             non_finite = 0 if info["finite"] else non_finite + 1
             if non_finite >= 20:
