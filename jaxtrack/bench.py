@@ -336,6 +336,33 @@ def _temp_bytes(compiled) -> int | None:
     return None if stats is None else int(stats.temp_size_in_bytes)
 
 
+def _compiled_row(jitted, args, batch: int, steps: int, devices: int) -> tuple[dict, Any]:
+    """Compile the jitted ``jitted`` on ``args``, call it once (first call) and time repeated calls; returns (the
+    timing fields of a JAX result row, the first call's output)."""
+    import jax
+
+    start = time.perf_counter()
+    compiled = jitted.lower(*args).compile()
+    compile_s = time.perf_counter() - start
+
+    def call():
+        return jax.block_until_ready(compiled(*args))
+
+    start = time.perf_counter()
+    out = call()
+    first_s = time.perf_counter() - start
+    timed = _time_calls(call, first_s)
+    times = [wall for wall, _ in timed]
+    best = min(times)
+    row = {
+        "batch": batch, "steps": steps, "devices": devices, "sharded": devices > 1, "seconds": best,
+        "seconds_all": times, "cpu_s": timed[times.index(best)][1], "steps_per_s": batch * steps / best,
+        "compile_s": compile_s, "first_call_s": first_s, "peak_mem_mb": _memory_mb(compiled, devices),
+        "memory_source": "xla_memory_analysis", "_call": call,
+    }
+    return row, out
+
+
 def _time_calls(call, first_s: float | None = None) -> list[tuple[float, float]]:
     """(wall, process CPU) seconds of repeated calls of ``call()``; CPU time counts every thread of the process."""
     times: list[tuple[float, float]] = []
@@ -365,38 +392,8 @@ def measure_jax(loop, params, plant_state, batch: int, steps: int, dtype, mode: 
         fn = jax.jit(jax.value_and_grad(loss_function(loop, params, plant_state, steps, target)))
         gains = jnp.stack([params.controller.kp, params.controller.ki]).astype(dtype)
         args = (gains, friction, keys)
-    start = time.perf_counter()
-    lowered = fn.lower(*args)
-    compiled = lowered.compile()
-    compile_s = time.perf_counter() - start
-
-    def call():
-        return jax.block_until_ready(compiled(*args))
-
-    start = time.perf_counter()
-    out = call()
-    first_s = time.perf_counter() - start
-    timed = _time_calls(call, first_s)
-    times = [wall for wall, _ in timed]
-    best = min(times)
-    best_cpu = timed[times.index(best)][1]
-    row = {
-        "impl": "jax",
-        "mode": mode,
-        "batch": batch,
-        "steps": steps,
-        "devices": devices,
-        "sharded": devices > 1,
-        "seconds": best,
-        "seconds_all": times,
-        "cpu_s": best_cpu,
-        "steps_per_s": batch * steps / best,
-        "compile_s": compile_s,
-        "first_call_s": first_s,
-        "peak_mem_mb": _memory_mb(compiled, devices),
-        "memory_source": "xla_memory_analysis",
-        "_call": call,
-    }
+    row, out = _compiled_row(fn, args, batch, steps, devices)
+    row = {"impl": "jax", "mode": mode, **row}
     if mode == "grad":
         value, grad = out
         row["loss"] = float(value)
@@ -606,26 +603,8 @@ def measure_function(fn, args, batch: int, steps: int, devices: int, mode: str, 
     """Compile ``fn`` (jitted) on ``args`` and time it; a result row like :func:`measure_jax`'s."""
     import jax
 
-    start = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - start
-
-    def call():
-        return jax.block_until_ready(compiled(*args))
-
-    start = time.perf_counter()
-    out = call()
-    first_s = time.perf_counter() - start
-    timed = _time_calls(call, first_s)
-    times = [wall for wall, _ in timed]
-    best = min(times)
-    row = {
-        "loop": loop, "impl": "jax", "mode": mode, "batch": batch, "steps": steps, "devices": devices,
-        "sharded": devices > 1, "seconds": best, "seconds_all": times, "cpu_s": timed[times.index(best)][1],
-        "steps_per_s": batch * steps / best, "compile_s": compile_s, "first_call_s": first_s,
-        "peak_mem_mb": _memory_mb(compiled, devices), "memory_source": "xla_memory_analysis", "_call": call,
-    }
-    return row, out
+    row, out = _compiled_row(jax.jit(fn), args, batch, steps, devices)
+    return {"loop": loop, "impl": "jax", "mode": mode, **row}, out
 
 
 def _finish_grad_row(row, out):
