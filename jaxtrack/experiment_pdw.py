@@ -185,20 +185,29 @@ def build_variant(resolved: dict, num_steps: int, variant: str | None = None):
     return Built(loop, engine.LoopParams(plant_params, sensor_params, controller_params), initial_state, num_steps)
 
 
+SPEED_FLOOR, YAW_RATE_FLOOR = 1.0, 5.0  # [m/s], [rad/s]: the smallest runaway limits of diverged()
+
+
 def diverged(records, variants: list[dict]) -> np.ndarray:
     """(V,) bool: :func:`jaxtrack.experiment.diverged`, or a body speed above max(1 m/s, 10 |reference.speed|) or a
     yaw rate above max(5 rad/s, 10 |reference.yaw_rate|): an order of magnitude beyond anything this rover can
     drive on soil, i.e. a numerical blow-up of the plant step (such as the one the earlier linearly implicit step
     had in Task 3 at 55 mm/s, with a wheel held near standstill in a tight turn)."""
+    speed_limit = np.array([max(SPEED_FLOOR, 10.0 * abs(v["reference"]["speed"])) for v in variants])
+    yaw_limit = np.array([max(YAW_RATE_FLOOR, 10.0 * abs(v["reference"]["yaw_rate"])) for v in variants])
+    return runaway(records.plant, speed_limit, yaw_limit)
+
+
+def runaway(plant_records, speed_limit, yaw_limit) -> np.ndarray:
+    """(B,) bool: :func:`jaxtrack.experiment.diverged` of the plant records (B, N, ...), or a body speed above
+    ``speed_limit`` [m/s] or a yaw rate above ``yaw_limit`` [rad/s] (scalars or (B,)) anywhere in the rollout."""
     from jaxtrack.experiment import diverged as generic
 
-    flags = np.asarray(generic(records.plant))
-    velocity = np.asarray(records.plant.body_velocity, np.float64)
+    flags = np.asarray(generic(plant_records))
+    velocity = np.asarray(plant_records.body_velocity, np.float64)
     with np.errstate(invalid="ignore"):
         speed = np.nanmax(np.abs(velocity[..., :2]), axis=(-1, -2))
         yaw_rate = np.nanmax(np.abs(velocity[..., 2]), axis=-1)
-    speed_limit = np.array([max(1.0, 10.0 * abs(v["reference"]["speed"])) for v in variants])
-    yaw_limit = np.array([max(5.0, 10.0 * abs(v["reference"]["yaw_rate"])) for v in variants])
     return flags | (speed > speed_limit) | (yaw_rate > yaw_limit)
 
 

@@ -264,20 +264,12 @@ def _rover_metrics(records, index, resolved, is_diverged):
     return experiment_pdw.variant_metrics(records, index, resolved, is_diverged)
 
 
-ROVER_SPEED_LIMIT, ROVER_YAW_RATE_LIMIT = 1.0, 5.0  # [m/s], [rad/s]: the floors of experiment_pdw.diverged
-
-
 def _rover_diverged(plant_records):
-    """:func:`jaxtrack.experiment.diverged`, or a body speed above 1 m/s or a yaw rate above 5 rad/s (the floors of
-    :func:`jaxtrack.experiment_pdw.diverged`, which the tuner's commands of at most 0.1 m/s never raise)."""
-    from jaxtrack import experiment
+    """:func:`jaxtrack.experiment_pdw.runaway` at the floors of :func:`jaxtrack.experiment_pdw.diverged` (1 m/s,
+    5 rad/s), which the tuner's commands of at most 0.1 m/s never raise."""
+    from jaxtrack import experiment_pdw
 
-    flags = np.asarray(experiment.diverged(plant_records))
-    velocity = np.asarray(plant_records.body_velocity, np.float64)
-    with np.errstate(invalid="ignore"):
-        speed = np.nanmax(np.abs(velocity[..., :2]), axis=(-1, -2))
-        yaw_rate = np.nanmax(np.abs(velocity[..., 2]), axis=-1)
-    return flags | (speed > ROVER_SPEED_LIMIT) | (yaw_rate > ROVER_YAW_RATE_LIMIT)
+    return experiment_pdw.runaway(plant_records, experiment_pdw.SPEED_FLOOR, experiment_pdw.YAW_RATE_FLOOR)
 
 
 def _rover_tunable():
