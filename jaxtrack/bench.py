@@ -797,6 +797,31 @@ def run_rover(settings: Settings, log=None) -> list[dict]:
     return rows
 
 
+# --------------------------------------------------------------------------------------------------------------
+# Arithmetic work per control step and the compute bound it sets (jaxtrack.bench_work)
+
+NEWTON_TRIPS_MEASURED = 3  # loop trips of 4 Newton iterations a 4096-batch circle step takes (12 of 16; _newton)
+
+
+def circle_work(built, steps_per_s: float = STEPS_TARGET) -> dict:
+    """The circle step's arithmetic per rollout (:func:`jaxtrack.bench_work.operation_counts` of ``loop.step``, the
+    crawler Newton loop at :data:`NEWTON_TRIPS_MEASURED` trips) and the elementwise rate ``steps_per_s`` would need
+    against this CPU's peak (:func:`jaxtrack.bench_work.required_rate`)."""
+    import jax
+
+    from jaxtrack import bench_work
+    from jaxtrack.plants import tracked
+
+    state = built.loop.init(built.params, built.initial_state, jax.random.PRNGKey(0))
+    counts = bench_work.operation_counts(built.loop.step, built.params, state, while_trips=NEWTON_TRIPS_MEASURED)
+    return {
+        "newton_iterations": NEWTON_TRIPS_MEASURED * tracked.NEWTON_UNROLL,
+        "arithmetic": counts["arithmetic"], "transcendental": counts["transcendental"],
+        "by_primitive": {k: v for k, v in counts["by_primitive"].items() if k not in bench_work.DATA_MOVEMENT},
+        "required": bench_work.required_rate(counts, steps_per_s),
+    }
+
+
 def machine_info() -> dict:
     """The machine and software the bench ran on."""
     import jax
@@ -931,10 +956,12 @@ def run_bench(settings: Settings, log=_log) -> dict:
             for row in rows:
                 row.pop("_call", None)
                 row.setdefault("loop", "crawler")
-        long_rollout = {}
+        long_rollout, circle_work_estimate = {}, {}
         if "circle" in settings.loops:
             circle_rows, long_rollout = run_circle(settings, log)
             rows += circle_rows
+            log("circle: counting the step's arithmetic")
+            circle_work_estimate = circle_work(build_experiment(CIRCLE_CONFIG, settings.dtype))
         if "rover" in settings.loops:
             rows += run_rover(settings, log)
     finally:
@@ -990,6 +1017,7 @@ def run_bench(settings: Settings, log=_log) -> dict:
         },
         "results": rows,
         "long_rollout": long_rollout,
+        "circle_work": circle_work_estimate,
         "targets": targets,
         "speedup_4096": speedup.get(TARGET_BATCH),
         "speedup_target": SPEEDUP_TARGET,
@@ -1024,6 +1052,18 @@ def run(args: argparse.Namespace) -> int:
     if long:
         print(f"circle, {long['steps']}-step ({LONG_ROLLOUT_S:g} s) rollout at batch {long['batch']}: grad/fwd "
               f"{long['grad_over_forward']:.2f} (target <= {GRAD_RATIO_TARGET:g})")
+    work = report.get("circle_work") or {}
+    if work:
+        required = work["required"]
+        line = (f"circle step, per rollout (jaxpr count, Newton at {work['newton_iterations']} iterations): "
+                f"{work['arithmetic']:,.0f} arithmetic ({work['by_primitive'].get('div', 0):,.0f} divides) and "
+                f"{work['transcendental']:,.0f} transcendental operations; {required['steps_per_s']:,.0f} steps/s "
+                f"need at least {required['lane_ops_per_s']:.3g} lane operations/s")
+        if "over_peak" in required:
+            line += (f", {required['over_peak']:.2f}x this CPU's peak ({required['peak']['cores']} cores, "
+                     f"{required['peak']['lanes']} lanes, {required['over_peak_256bit']:.2f}x at XLA:CPU's 256-bit "
+                     "default)")
+        print(line)
     for name, target in report["targets"].items():
         if target["value"] is not None:
             print(f"target {name}: {target['value']:,.2f} vs {target['target']:,g}: {'met' if target['met'] else 'NOT met'}")

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtrack import bench, bench_numpy, bench_numpy_position, engine, sensors
+from jaxtrack import bench, bench_numpy, bench_numpy_position, bench_work, engine, sensors
 from jaxtrack.controllers import crawler_velocity
 from jaxtrack.errors import ConfigError
 from jaxtrack.plants import tracked
@@ -230,3 +230,45 @@ def test_circle_numpy_loop_is_the_jax_loop():
     np.testing.assert_allclose(np_final.controller.previous_torque, final.controller.previous_torque, rtol=0, atol=1e-8)
     np.testing.assert_allclose(np_final.controller.heading_covariance, final.controller.heading.covariance, rtol=0,
                                atol=1e-14)
+
+
+def test_operation_counts_multiply_loop_bodies():
+    # f on a (3,) array: tanh (3 transcendental), a mul and an add (6 arithmetic), a divide inside a scan of length
+    # 5 (15), a mul inside a while loop counted at 4 trips (12); the broadcast of the constant is data movement.
+    def f(x):
+        y = jnp.tanh(x) * x + 1.0
+        y, _ = jax.lax.scan(lambda c, _: (c / 2.0, None), y, None, length=5)
+        _, y = jax.lax.while_loop(lambda s: s[0] < 3, lambda s: (s[0] + 1, s[1] * 1.5), (0, y))
+        return y
+
+    counts = bench_work.operation_counts(f, jnp.ones(3), while_trips=4)
+    assert counts["transcendental"] == 3
+    assert counts["by_primitive"]["div"] == 15
+    assert counts["by_primitive"]["mul"] == 3 + 12
+    # while: the counter's add and compare run once per trip too (1 element each, 4 trips).
+    assert counts["arithmetic"] == 3 + 3 + 15 + 12 + 4 + 4
+
+
+def test_operation_counts_number_values_not_variables():
+    # The primal re-traced inside jax.jvp is the same computation (counted once); two calls of one jitted function
+    # on different arguments are two computations (its body is one Jaxpr object shared by both calls).
+    def g(x):
+        return jnp.clip(jnp.tanh(x), -0.5, 0.5)
+
+    def f(x):
+        value, slope = jax.jvp(g, (x,), (jnp.ones_like(x),))
+        return value + g(x) + g(2.0 * x) + slope
+
+    counts = bench_work.operation_counts(f, jnp.ones(()))
+    assert counts["by_primitive"]["tanh"] == 2  # g(x) inside jvp and g(x) again: one; g(2x): another
+    assert counts["by_primitive"]["max"] == 2 and counts["by_primitive"]["min"] == 2
+
+
+def test_required_rate_against_peak():
+    counts = {"arithmetic": 900.0, "transcendental": 100.0}
+    required = bench_work.required_rate(counts, 2e6)
+    assert required["lane_ops_per_s"] == 2e9
+    if required["peak"]:
+        peak = required["peak"]
+        assert peak["lane_ops_per_s"] == peak["cores"] * peak["clock_hz"] * peak["lanes"] * 2
+        assert np.isclose(required["over_peak"], 2e9 / peak["lane_ops_per_s"])
