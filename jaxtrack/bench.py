@@ -593,21 +593,6 @@ def _keys(batch: int, seed: int = 0):
     return jax.device_put(keys, jax.local_devices()[0]), 1
 
 
-def _single_device_keys(batch: int, seed: int = 0):
-    """Per-rollout keys of the rover rows, on one device.
-
-    Not sharded: the rover program run over the two host devices hung at batch 1024, with ``jit`` sharding (twice)
-    and with ``shard_map`` (each device running its own loops, no cross-device predicate; once, 2026-12-16): 0 % CPU
-    for 10 minutes, every thread waiting in the XLA:CPU runtime. At batch 64 the ``shard_map`` version ran and was
-    bitwise the one-device result. Cause not identified. ``jaxtrack sweep`` runs single-device blocks and is not
-    affected.
-    """
-    import jax
-
-    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
-    return jax.device_put(keys, jax.local_devices()[0]), 1
-
-
 def measure_function(fn, args, batch: int, steps: int, devices: int, mode: str, loop: str) -> dict:
     """Compile ``fn`` (jitted) on ``args`` and time it; a result row like :func:`measure_jax`'s."""
     import jax
@@ -766,7 +751,7 @@ def run_rover(settings: Settings, log=None) -> list[dict]:
     built = build_experiment(ROVER_CONFIG, settings.dtype)
     rows = []
     for batch in settings.batches:
-        keys, devices = _single_device_keys(batch)
+        keys, devices = _keys(batch)
         log(f"rover: jax forward, batch {batch}, {settings.steps} steps")
         forward, out = measure_function(rover_forward_function(built, settings.steps), (keys,), batch, settings.steps,
                                         devices, "forward", "rover")

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from jaxtrack import small_linalg
 from jaxtrack.surrogates import EXACT, Gradients
 
 
@@ -61,7 +62,7 @@ def matrix_d(mass, tread, yaw_inertia, motor_inertia, sprocket_radius, order: st
     diagonal = mass / 4 + yaw_inertia / w**2 + motor_inertia / r**2
     off_diagonal = mass / 4 - yaw_inertia / w**2
     inertia = r**2 * jnp.stack([jnp.stack([diagonal, off_diagonal]), jnp.stack([off_diagonal, diagonal])])
-    inverse = jnp.linalg.inv(jacobian)
+    inverse = small_linalg.inverse2(jacobian)
     if order == "as_printed":
         return inverse @ inertia / r
     if order == "consistent":

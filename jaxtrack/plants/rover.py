@@ -148,6 +148,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxtrack import small_linalg
 from jaxtrack import terramechanics as tm
 from jaxtrack.errors import ParameterError, check_ranges, fill_defaults
 
@@ -709,7 +710,7 @@ def _newton(linearise, guess) -> _NewtonCarry:
 
     def evaluate(point):
         value, jacobian, contact, contact_jacobian = linearise(point)
-        direction = -jnp.linalg.solve(jacobian, value)
+        direction = -small_linalg.solve(jacobian, value)
         next_contact = jax.tree.map(lambda c, j: c + j @ direction, contact, contact_jacobian)
         return jnp.sum((value / scale) ** 2), direction, contact, next_contact
 
@@ -763,8 +764,9 @@ def _newton(linearise, guess) -> _NewtonCarry:
 
 
 def _dense_tangent_solve(linear, rhs):
-    """Solve linear(x) = rhs for the 9 fast states with the dense matrix I − h ∂f/∂z at the root."""
-    return jnp.linalg.solve(jax.jacfwd(linear)(jnp.zeros_like(rhs)), rhs)
+    """Solve linear(x) = rhs for the 9 fast states with the dense matrix I − h ∂f/∂z at the root (written-out
+    elimination, :func:`jaxtrack.small_linalg.solve`: LAPACK's batched solve deadlocks over several host devices)."""
+    return small_linalg.solve(jax.jacfwd(linear)(jnp.zeros_like(rhs)), rhs)
 
 
 @jax.custom_jvp
