@@ -27,6 +27,16 @@ fixed point after ~12 (the last ones dither by a few ulps), so the bitwise-exact
 :func:`jaxtrack.plants.tracked._newton` saves only ~4 %; a tolerance exit (4 ulps) would save 27 % but moves
 crawler speeds by up to 5 ulps, which the plant's chatter test (``reversal_count <= 4``) does not tolerate.
 
+Arithmetic (:func:`circle_work`, :mod:`jaxtrack.bench_work`; printed after the table): one circle control step of
+one rollout is ~39,600 elementwise arithmetic operations (4,400 of them divides) and ~410 transcendentals, counted
+on the jaxpr with value numbering and the Newton loop at 12 iterations. The 5 M steps/s target then needs at least
+2.0e11 lane operations per second, 1.2x the 2-core AVX-512 peak of the project's VM (2.4x at XLA:CPU's default
+256-bit vectors): out of reach whatever the implementation. The measured ~0.39 M steps/s use 19 % of the 256-bit
+peak.
+
+The rover rows are sharded over the host devices too: the rover program deadlocked there at batch 1024 while its
+9x9 solves went through LAPACK's batched LU, which blocks XLA's intra-op pool threads (:mod:`jaxtrack.small_linalg`).
+
 The crawler loop is the engine's :class:`jaxtrack.engine.ClosedLoop` of the tracked vehicle
 (:class:`jaxtrack.plants.tracked.TrackedVehicle` on loose sand, so that the crawlers slip), its sensors
 (:class:`jaxtrack.sensors.TrackedSensors`) and the crawler-velocity PI controller, with T = 3 ms and 6 plant sub-steps
