@@ -663,8 +663,9 @@ def measure_numpy_circle(built, batch: int, steps: int, dtype) -> dict:
                           dtype=np.dtype(dtype))
 
 
-def run_circle(settings: Settings, log=None) -> tuple[list[dict], dict]:
-    """Rows of the full circle loop (JAX forward, gradient, NumPy) and its long-rollout grad/fwd."""
+def run_circle(settings: Settings, log=None) -> tuple[list[dict], dict, dict]:
+    """Rows of the full circle loop (JAX forward, gradient, NumPy), its long-rollout grad/fwd and its arithmetic
+    (:func:`circle_work`)."""
     import jax.numpy as jnp
 
     log = log or _log
@@ -731,7 +732,8 @@ def run_circle(settings: Settings, log=None) -> tuple[list[dict], dict]:
             "compile_grad_s": grad["compile_s"], "peak_mem_forward_mb": forward["peak_mem_mb"],
             "peak_mem_grad_mb": grad["peak_mem_mb"], "loss": grad["loss"], "grad_finite": grad["grad_finite"],
         }
-    return rows, long
+    log("circle: counting the step's arithmetic")
+    return rows, long, circle_work(built)
 
 
 def jax_value_and_grad(fn):
@@ -953,10 +955,8 @@ def run_bench(settings: Settings, log=_log) -> dict:
                 row.setdefault("loop", "crawler")
         long_rollout, circle_work_estimate = {}, {}
         if "circle" in settings.loops:
-            circle_rows, long_rollout = run_circle(settings, log)
+            circle_rows, long_rollout, circle_work_estimate = run_circle(settings, log)
             rows += circle_rows
-            log("circle: counting the step's arithmetic")
-            circle_work_estimate = circle_work(build_experiment(CIRCLE_CONFIG, settings.dtype))
         if "rover" in settings.loops:
             rows += run_rover(settings, log)
     finally:

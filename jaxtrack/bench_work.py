@@ -25,7 +25,7 @@ TRANSCENDENTAL = frozenset(
     {"tanh", "exp", "exp2", "expm1", "log", "log1p", "sin", "cos", "tan", "atan2", "asin", "acos", "atan", "sqrt",
      "rsqrt", "cbrt", "pow", "erf", "erf_inv", "logistic", "sinh", "cosh", "asinh", "acosh", "atanh"}
 )
-# Primitives that move or relabel data without arithmetic (not priced).
+# Primitives that move or relabel data without arithmetic (counted apart, not as work).
 DATA_MOVEMENT = frozenset(
     {"broadcast_in_dim", "reshape", "squeeze", "expand_dims", "concatenate", "slice", "dynamic_slice",
      "dynamic_update_slice", "gather", "scatter", "transpose", "convert_element_type", "copy", "copy_p", "iota",

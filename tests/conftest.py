@@ -9,8 +9,8 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # One persistent XLA compilation cache for the whole session, fresh each run (so a clean checkout tests a cold
 # start) and removed at exit: modules that compile the same closed loop (same program, shapes and flags) load it
 # instead of compiling it again (measured on the rover tuning objective: reverse-mode compile 38.6 s -> 17.6 s on a
-# cache hit; what remains is tracing and lowering). JAX keys each entry on the program, the compile options and the
-# jax/jaxlib versions, so a hit is the same executable.
+# cache hit; what remains is tracing and lowering; the whole suite in one process: 18 min 39 s -> 18 min 0 s). JAX
+# keys each entry on the program, the compile options and the jax/jaxlib versions, so a hit is the same executable.
 _XLA_CACHE = tempfile.mkdtemp(prefix="jaxtrack-tests-xla-cache-")
 atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _XLA_CACHE)
