@@ -22,17 +22,18 @@ atan2 into libm calls (``sincosf``, ``sinf``, ``cosf``, ``atan2f`` in 8 kernels;
 while exp, expm1 and tanh are inlined and vectorised (8 lanes, AVX2 width). Under perf 64 % of the time is in the
 generated kernels, ~15 % in the thunk executor and ~12 % in malloc/free of the runtime: the per-thunk cost, not
 libm, is the overhead. Every fusion of ~2048 elements is also split in two intra-op tasks
-(``outer_dimension_partitions``) on top of the two-device sharding. In float32 the 16 Newton iterations reach a
-fixed point after ~12 (the last ones dither by a few ulps), so the bitwise-exact early exit of
-:func:`jaxtrack.plants.tracked._newton` saves only ~4 %; a tolerance exit (4 ulps) would save 27 % but moves
-crawler speeds by up to 5 ulps, which the plant's chatter test (``reversal_count <= 4``) does not tolerate.
+(``outer_dimension_partitions``) on top of the two-device sharding. In float32 the 16 Newton iterations used to reach
+a fixed point only after ~12-15 (the last ones dither by a few ulps); each crawler of each rollout now stops on its
+own after a Newton step of at most 4 ulps (:func:`jaxtrack.plants.tracked._newton`), and a 4096-batch needs 2.4
+loop trips (9.6 iterations) per sub-step instead of 3.8: kernels per control step 1,833 → 1,356 at batch 2048 on
+one device, forward +13 % at batch 4096 (two back-to-back pairs, 2026-12-16).
 
 Arithmetic (:func:`circle_work`, :mod:`jaxtrack.bench_work`; printed after the table): one circle control step of
-one rollout is ~39,600 elementwise arithmetic operations (4,400 of them divides) and ~410 transcendentals, counted
-on the jaxpr with value numbering and the Newton loop at 12 iterations. The 5 M steps/s target then needs at least
-2.0e11 lane operations per second, 1.2x the 2-core AVX-512 peak of the project's VM (2.4x at XLA:CPU's default
-256-bit vectors): out of reach whatever the implementation. The measured ~0.39 M steps/s use 19 % of the 256-bit
-peak.
+one rollout is ~35,300 elementwise arithmetic operations (3,800 of them divides) and ~380 transcendentals, counted
+on the jaxpr with value numbering and the Newton loop at the 9.6 iterations of a 4096-batch (39,600 at the 12
+iterations before the per-element stop). The 5 M steps/s target then needs at least 1.8e11 lane operations per
+second, 1.07x the 2-core AVX-512 peak of the project's VM (2.1x at XLA:CPU's default 256-bit vectors): out of reach
+whatever the implementation.
 
 The rover rows are sharded over the host devices too: the rover program deadlocked there at batch 1024 while its
 9x9 solves went through LAPACK's batched LU, which blocks XLA's intra-op pool threads (:mod:`jaxtrack.small_linalg`).
@@ -797,7 +798,9 @@ def run_rover(settings: Settings, log=None) -> list[dict]:
 # --------------------------------------------------------------------------------------------------------------
 # Arithmetic work per control step and the compute bound it sets (jaxtrack.bench_work)
 
-NEWTON_TRIPS_MEASURED = 3  # loop trips of 4 Newton iterations a 4096-batch circle step takes (12 of 16; _newton)
+# Loop trips of 4 Newton iterations per plant sub-step that a 4096-batch circle rollout takes on average (jax.profiler
+# thunk counts, 2026-12-16: 14.4 trips per control step of 6 sub-steps; tracked._newton's per-element stop).
+NEWTON_TRIPS_MEASURED = 2.4
 
 
 def circle_work(built, steps_per_s: float = STEPS_TARGET) -> dict:

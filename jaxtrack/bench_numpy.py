@@ -8,10 +8,10 @@ is (B,) or (B, 2) (right, left crawler) and every parameter is a scalar or (B,) 
 Same algorithm, step by step (see :mod:`jaxtrack.plants.tracked` for the equations):
 
 * crawler speeds by backward Euler with frozen ground speeds, solved by the same bracketed, safeguarded Newton
-  iteration with the same iteration limit (:data:`jaxtrack.plants.tracked.CRAWLER_SOLVER_ITERATIONS`) and the same
-  early exit (after a trip of :data:`~jaxtrack.plants.tracked.NEWTON_UNROLL` iterations that changed nothing, which
-  leaves the result bitwise that of the full count), the same bracket narrowed at the same kinks, the same start
-  and the same bisection rule; the slope ∂r/∂v that JAX gets from ``jax.jvp`` is written out analytically;
+  iteration with the same iteration limit (:data:`jaxtrack.plants.tracked.CRAWLER_SOLVER_ITERATIONS`), the same
+  per-element stop (a Newton step of at most :data:`~jaxtrack.plants.tracked.NEWTON_TOLERANCE_ULPS` ulps freezes
+  the element) and the same loop exit (tested every :data:`~jaxtrack.plants.tracked.NEWTON_UNROLL` iterations),
+  the same bracket narrowed at the same kinks, the same start and the same bisection rule; the slope ∂r/∂v that JAX gets from ``jax.jvp`` is written out analytically;
 * body velocities by the same linearly implicit Euler step ν⁺ = ν + h (I − h ∂a/∂ν)⁻¹ a(ν) under the driving force
   the crawler solve balanced; the 3×3 Jacobian ∂a/∂(v_x, v_y, φ̇) that JAX gets from ``jax.jacfwd`` is derived by
   hand (:func:`body_acceleration_and_jacobian`, checked against ``jax.jacfwd`` in ``tests/test_bench.py``) and the
@@ -35,7 +35,12 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from jaxtrack.plants.tracked import CRAWLER_SOLVER_ITERATIONS, LATERAL_QUADRATURE_NODES, NEWTON_UNROLL
+from jaxtrack.plants.tracked import (
+    CRAWLER_SOLVER_ITERATIONS,
+    LATERAL_QUADRATURE_NODES,
+    NEWTON_TOLERANCE_ULPS,
+    NEWTON_UNROLL,
+)
 
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(LATERAL_QUADRATURE_NODES)
 _SERIES_SWITCH = 0.1  # jaxtrack.terrain: |a| below which the Taylor series of f(a) is used
@@ -254,20 +259,26 @@ def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, torque, dt):
         low = np.where((value <= 0) & (kink > low), kink, low)
         high = np.where((value >= 0) & (kink < high), kink, high)
     speed = np.where(value <= 0, low, high)  # value = r(v_g): the root is on the concave side when <= 0
+    tolerance_factor = NEWTON_TOLERANCE_ULPS * np.finfo(speed.dtype).eps
+    done = np.zeros(speed.shape, bool)
     for iteration in range(CRAWLER_SOLVER_ITERATIONS):
-        if iteration % NEWTON_UNROLL == 0:
-            trip_start = (speed, low, high)
-        value, slope = residual(speed, derivative=True)
-        low = np.where(value <= 0, speed, low)
-        high = np.where(value >= 0, speed, high)
-        step = value / slope
-        candidate = speed - step
-        inside = (candidate >= low) & (candidate <= high) & (np.abs(step) < high - low)
-        speed = np.where(inside, candidate, 0.5 * (low + high))
-        # tracked._newton's early exit: a trip that changed nothing anywhere repeats itself to the end.
-        trip_end = iteration % NEWTON_UNROLL == NEWTON_UNROLL - 1
-        if trip_end and all(np.array_equal(a, b) for a, b in zip(trip_start, (speed, low, high))):
+        # tracked._newton's exit: checked once per trip of NEWTON_UNROLL iterations, when every element has stopped.
+        if iteration % NEWTON_UNROLL == 0 and done.all():
             break
+        value, slope = residual(speed, derivative=True)
+        step = value / slope
+        new_low = np.where(step <= 0, speed, low)
+        new_high = np.where(step >= 0, speed, high)
+        candidate = speed - step
+        inside = (candidate >= new_low) & (candidate <= new_high) & (np.abs(step) < new_high - new_low)
+        new_speed = np.where(inside, candidate, 0.5 * (new_low + new_high))
+        tolerance = tolerance_factor * np.maximum(np.abs(new_speed), c.floor_2)
+        converged = (inside & (np.abs(step) <= tolerance)) | (new_high - new_low <= tolerance)
+        # An element that has stopped keeps its speed and bracket (tracked._newton's per-element freeze).
+        speed = np.where(done, speed, new_speed)
+        low = np.where(done, low, new_low)
+        high = np.where(done, high, new_high)
+        done = done | converged
     return speed
 
 

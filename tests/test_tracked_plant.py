@@ -275,10 +275,19 @@ def chatter_amplitude(slip_velocity):
     return float(np.max(np.where(zigzag, size, 0.0), initial=0.0))
 
 
+# A reversal counts only when both steps around it exceed this [m/s]. At a steady state Δs is rounding noise that
+# changes sign at random (measured 1.7e-18 m/s, a few ulps of the crawler speeds, after the crawler solve's
+# per-element tolerance exit); 1e-12 m/s is 500x the rounding of a 10 m/s speed in float64, 1e-7 of the chatter
+# threshold below and 1/600 of the smallest genuine extremum of these runs (6.6e-7 m/s).
+REVERSAL_FLOOR = 1e-12
+
+
 def reversal_count(slip_velocity):
-    """Number of step-to-step direction reversals of s per crawler (genuine extrema are few)."""
+    """Number of step-to-step direction reversals of s per crawler whose steps both exceed
+    :data:`REVERSAL_FLOOR` (genuine extrema are few)."""
     delta = np.diff(slip_velocity, axis=0)
-    return np.sum(delta[1:] * delta[:-1] < 0, axis=0)
+    large = np.minimum(np.abs(delta[1:]), np.abs(delta[:-1])) > REVERSAL_FLOOR
+    return np.sum((delta[1:] * delta[:-1] < 0) & large, axis=0)
 
 
 # Chatter threshold. An explicit scheme on the crawler mode (J_c = J_m/R² = 1.24 g against ≈ 1e4 N s/m of slip

@@ -88,6 +88,7 @@ from jaxtrack.terrain import track_traction
 LATERAL_QUADRATURE_NODES = 8
 CRAWLER_SOLVER_ITERATIONS = 16
 NEWTON_UNROLL = 4  # Newton iterations per loop trip (fewer loop-carried copies; the early exit is tested per trip)
+NEWTON_TOLERANCE_ULPS = 4  # an element stops after a Newton step of at most this many ulps of max(|v⁺|, ε)
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(LATERAL_QUADRATURE_NODES)
 
 
@@ -466,9 +467,9 @@ def _pair_newton(params: TrackedParams, crawler_speed, ground_speed, torque, dt)
         problems = [
             _crawler_problem(params, normal_force, crawler_speed[i], ground_speed[i], torque[i], dt) for i in range(2)
         ]
-        return jnp.stack(_newton(problems, [problem.bracket() for problem in problems]))
+        return jnp.stack(_newton(problems, [problem.bracket() for problem in problems], params.slip_velocity_floor))
     problem = _crawler_problem(params, normal_force, crawler_speed, ground_speed, torque, dt)
-    return _newton([problem], [problem.bracket()])[0]
+    return _newton([problem], [problem.bracket()], params.slip_velocity_floor)[0]
 
 
 @_crawler_newton.def_vmap
@@ -486,56 +487,66 @@ def _crawler_newton_batched(axis_size, in_batched, params, crawler_speed, ground
     return jnp.transpose(jnp.broadcast_to(speeds, (2, axis_size))), True
 
 
-def _newton(problems, starts):
+def _newton(problems, starts, scale):
     """Safeguarded Newton iterations on each problem from its (guess, low, high), elementwise; returns the speeds.
 
     One iteration: r, r' = jvp of the residual; step = r/r'; the bracket end on the side of r's sign moves to the
     iterate (r' ≥ J_c/h > 0, so sign(step) = sign(r), and the step's sign is tested); the Newton point is taken when
     it lies inside the bracket and the step is shorter than the bracket, else the bracket's midpoint.
-    At most :data:`CRAWLER_SOLVER_ITERATIONS` iterations, in loop trips of :data:`NEWTON_UNROLL`; the loop stops
-    early after a trip that left every (speed, low, high) of every element unchanged (under ``vmap``: of every
-    crawler of every rollout in the batch; the elements that have settled are iterated on). The iteration map of
-    a settled element is then periodic with a period dividing the trip length (a fixed point, almost always), and
-    the iteration limit is a multiple of the trip length, so the further trips, and the remaining trips up to the
-    limit, return the same values: the result is bitwise that of all :data:`CRAWLER_SOLVER_ITERATIONS` iterations.
-    In float32 the last iterations dither by a few ulps before the bracket collapses, so a batch of 4096 circle
-    rollouts still needs about 12 of the 16 (``jaxtrack.bench``, Profile).
+
+    Each element stops on its own (it is frozen: later iterations leave its speed unchanged) after the first
+    iteration whose Newton step was taken and no longer than :data:`NEWTON_TOLERANCE_ULPS` units in the last place
+    of ``max(|v⁺|, scale)`` (``scale`` = the slip-velocity floor ε), or whose bracket has shrunk to that width.
+    Newton converges quadratically here, so the step before the last is already at rounding level; without this
+    test float32 iterates dither by a few ulps until the iteration limit. An element's result depends on its own
+    iterates only, so it is the same in any batch (chunk size and device count change nothing); the loop runs in
+    trips of :data:`NEWTON_UNROLL` iterations while any element of the batch (under ``vmap``: any crawler of any
+    rollout) is still moving, at most :data:`CRAWLER_SOLVER_ITERATIONS` iterations. An element that does not
+    converge within the limit keeps its last iterate, which the bracket keeps within the root's sign change.
     """
+    dtype = jnp.result_type(starts[0][0])
+    tolerance_factor = NEWTON_TOLERANCE_ULPS * jnp.finfo(dtype).eps
 
     def newton(problem, carry):
-        speed, low, high = carry
+        speed, low, high, done = carry
         value, slope = jax.jvp(problem.residual, (speed,), (jnp.ones_like(speed),))
         step = value / slope
-        low = jnp.where(step <= 0, speed, low)
-        high = jnp.where(step >= 0, speed, high)
+        new_low = jnp.where(step <= 0, speed, low)
+        new_high = jnp.where(step >= 0, speed, high)
         candidate = speed - step
         # A step spanning the whole bracket lands on the other end, already evaluated: a 2-cycle; bisect.
-        inside = (candidate >= low) & (candidate <= high) & (jnp.abs(step) < high - low)
-        speed = jnp.where(inside, candidate, 0.5 * (low + high))
-        return speed, low, high
+        inside = (candidate >= new_low) & (candidate <= new_high) & (jnp.abs(step) < new_high - new_low)
+        new_speed = jnp.where(inside, candidate, 0.5 * (new_low + new_high))
+        tolerance = tolerance_factor * jnp.maximum(jnp.abs(new_speed), scale)
+        converged = (inside & (jnp.abs(step) <= tolerance)) | (new_high - new_low <= tolerance)
+        return (
+            jnp.where(done, speed, new_speed),
+            jnp.where(done, low, new_low),
+            jnp.where(done, high, new_high),
+            done | converged,
+        )
 
     def block(carries):
         for _ in range(NEWTON_UNROLL):
             carries = tuple(newton(problem, carry) for problem, carry in zip(problems, carries))
         return carries
 
-    def moved(before, after):
-        changed = [jnp.any(old != new) for old, new in zip(jax.tree.leaves(before), jax.tree.leaves(after))]
-        return functools.reduce(jnp.logical_or, changed)
-
     def cond(state):
-        count, _, moving = state
+        count, carries = state
+        moving = functools.reduce(jnp.logical_or, [jnp.any(~carry[3]) for carry in carries])
         return (count < CRAWLER_SOLVER_ITERATIONS) & moving
 
     def body(state):
-        count, carries, _ = state
-        new = block(carries)
-        return count + NEWTON_UNROLL, new, moved(carries, new)
+        count, carries = state
+        return count + NEWTON_UNROLL, block(carries)
 
     if CRAWLER_SOLVER_ITERATIONS % NEWTON_UNROLL:
         raise ValueError("CRAWLER_SOLVER_ITERATIONS must be a multiple of NEWTON_UNROLL")
-    initial = (jnp.zeros((), jnp.int32), tuple(tuple(start) for start in starts), jnp.ones((), bool))
-    _, carries, _ = jax.lax.while_loop(cond, body, initial)
+    initial = (
+        jnp.zeros((), jnp.int32),
+        tuple((*start, jnp.zeros(jnp.shape(start[0]), bool)) for start in starts),
+    )
+    _, carries = jax.lax.while_loop(cond, body, initial)
     return tuple(carry[0] for carry in carries)
 
 
