@@ -309,18 +309,20 @@ def body_acceleration(params: TrackedParams, body_velocity, crawler_speed):
 
 def _body_acceleration_under_force(params: TrackedParams, body_velocity, force):
     """(3,) body accelerations of eqs. (5)–(7) under given driving forces (2,) [N] (the stepper's reaction force)."""
-    ground_speed = crawler_ground_speed(params, body_velocity)
-    resistance = params.rolling_resistance * normal_forces(params) * jnp.tanh(
-        ground_speed / params.sliding_velocity_scale
-    )
-    net = force - resistance
-    lateral_force, moment = skid_resistance(params, body_velocity)
+    # Per crawler in scalars (no (2,) arrays: under vmap they would be (B, 2), vectorised along the 2-long axis).
     v_x, v_y, yaw_rate = body_velocity[0], body_velocity[1], body_velocity[2]
+    half_tread = 0.5 * params.tread
+    resistance_scale = params.rolling_resistance * 0.5 * params.mass * params.gravity  # f_r N_i, N_i = m g / 2
+    net = [
+        force[i] - resistance_scale * jnp.tanh((v_x + sign * half_tread * yaw_rate) / params.sliding_velocity_scale)
+        for i, sign in enumerate((1.0, -1.0))
+    ]
+    lateral_force, moment = skid_resistance(params, body_velocity)
     return jnp.stack(
         [
             (net[0] + net[1]) / params.mass + v_y * yaw_rate,
             lateral_force / params.mass - v_x * yaw_rate,
-            (0.5 * params.tread * (net[0] - net[1]) + moment) / params.yaw_inertia,
+            (half_tread * (net[0] - net[1]) + moment) / params.yaw_inertia,
         ]
     )
 
@@ -360,7 +362,8 @@ def state_derivative(params: TrackedParams, state: TrackedState, torque) -> Trac
 
 
 def _solve_crawler_speed(params: TrackedParams, crawler_speed, ground_speed, torque, dt):
-    """Backward-Euler crawler speeds v⁺ (2,) [m/s] with frozen ground speeds; implicit gradient (custom_root).
+    """Backward-Euler crawler speeds (v_r⁺, v_l⁺), a pair of scalars [m/s], with frozen ground speeds; implicit gradient
+    (custom_root).
 
     The two crawlers are two independent scalar problems, solved side by side in one loop (one ``custom_root``
     whose unknown is the pair (v_r⁺, v_l⁺); its Jacobian is diagonal). The residuals the implicit gradient
@@ -387,8 +390,7 @@ def _solve_crawler_speed(params: TrackedParams, crawler_speed, ground_speed, tor
         diagonal = linear_fn(tuple(jnp.ones_like(r) for r in rhs))
         return tuple(r / d for r, d in zip(rhs, diagonal))
 
-    speeds = jax.lax.custom_root(residual, (crawler_speed[0], crawler_speed[1]), solve, tangent_solve)
-    return jnp.stack(speeds)
+    return jax.lax.custom_root(residual, (crawler_speed[0], crawler_speed[1]), solve, tangent_solve)
 
 
 class _CrawlerProblem(NamedTuple):
@@ -551,15 +553,19 @@ def _newton(problems, starts, scale):
 
 
 def _solve3(matrix, rhs):
-    """Solve a 3×3 linear system by Cramer's rule, written out in scalars (fuses and vectorises under vmap)."""
-    (a, b, c), (d, e, f), (g, h, i) = [[matrix[r, col] for col in range(3)] for r in range(3)]
+    """Solve a 3×3 linear system by Cramer's rule, written out in scalars (fuses and vectorises under vmap).
+
+    ``matrix`` is indexable as ``matrix[r][c]`` and ``rhs[r]`` (arrays or nested sequences of scalars); returns the
+    solution as a tuple of three scalars, so that under ``vmap`` each is a (B,) array (a (B, 3) result would be
+    vectorised along its 3-long axis by XLA:CPU)."""
+    (a, b, c), (d, e, f), (g, h, i) = [[matrix[r][col] for col in range(3)] for r in range(3)]
     x, y, z = rhs[0], rhs[1], rhs[2]
     cofactor_a, cofactor_b, cofactor_c = e * i - f * h, f * g - d * i, d * h - e * g
     det = a * cofactor_a + b * cofactor_b + c * cofactor_c
     x0 = x * cofactor_a + b * (f * z - y * i) + c * (y * h - e * z)
     x1 = a * (y * i - f * z) + x * cofactor_b + c * (d * z - y * g)
     x2 = a * (e * z - y * h) + b * (y * g - d * z) + x * cofactor_c
-    return jnp.stack([x0, x1, x2]) / det
+    return x0 / det, x1 / det, x2 / det
 
 
 def step(params: TrackedParams, state: TrackedState, torque, dt) -> tuple[TrackedState, TrackedOutput]:
@@ -567,40 +573,55 @@ def step(params: TrackedParams, state: TrackedState, torque, dt) -> tuple[Tracke
 
     The scheme (module docstring): implicit crawler speeds, linearly implicit body velocities, pose at the
     mid-step heading. Returns the new :class:`TrackedState` and the step's :class:`TrackedOutput`.
+
+    The body update is written on the three velocity components as separate scalars, stacked only into the new
+    state: under ``vmap`` every intermediate is then a (B,) array that XLA:CPU vectorises along the batch, where
+    (B, 3) arithmetic is vectorised along the 3-long axis (measured: the fused update took 78 µs per sub-step at
+    batch 2048, ~1/8 of a sub-step).
     """
     ground_speed = crawler_ground_speed(params, state.body_velocity)
-    crawler_speed = _solve_crawler_speed(params, state.crawler_speed, ground_speed, torque, dt)
-    applied_force = motor_force(params, torque, crawler_speed)
-    driving_force, slip = driving_forces(params, crawler_speed, ground_speed)
+    speeds = _solve_crawler_speed(params, state.crawler_speed, ground_speed, torque, dt)
+    crawler_speed = jnp.stack(speeds)
+    # The forces per crawler in scalars, stacked into (2,) only for the output (see the body update below).
+    normal_force = 0.5 * params.mass * params.gravity  # normal_forces(params), equal for both crawlers
+    slips = [slip_ratio(params, speeds[i], ground_speed[i]) for i in range(2)]
+    forces = [
+        track_traction(slip, normal_force, params.friction, params.shear_modulus, params.contact_length)
+        for slip in slips
+    ]
+    applied_force = jnp.stack([motor_force(params, torque[i], speeds[i]) for i in range(2)])
+    driving_force, slip = jnp.stack(forces), jnp.stack(slips)
 
     # The body receives exactly the driving force the crawler solve balanced (action = reaction within the step);
     # re-evaluating F_dr at the new body velocity instead would create a momentum error of (∂F/∂v_g) a h per step.
-    def acceleration(velocity):
-        return _body_acceleration_under_force(params, velocity, driving_force)
+    def acceleration(*components):
+        accel = _body_acceleration_under_force(params, jnp.stack(components), forces)
+        return accel[0], accel[1], accel[2]
 
-    velocity = state.body_velocity
-    # The Jacobian column by column (three JVPs): ``jacfwd`` would batch the tangents into a 3-long trailing axis,
-    # which XLA:CPU vectorises along instead of the batch.
-    eye = jnp.eye(3, dtype=velocity.dtype)
-    accel = acceleration(velocity)
-    columns = [jax.jvp(acceleration, (velocity,), (eye[i],))[1] for i in range(3)]
-    jacobian = jnp.stack(columns, axis=1)
-    new_velocity = velocity + dt * _solve3(eye - dt * jacobian, accel)
+    velocity = tuple(state.body_velocity[i] for i in range(3))
+    # The Jacobian column by column (three JVPs, one per velocity component): ``jacfwd`` would batch the tangents
+    # into a 3-long trailing axis, which XLA:CPU vectorises along instead of the batch.
+    accel = acceleration(*velocity)
+    columns = [
+        jax.jvp(acceleration, velocity, tuple(jnp.full_like(v, 1.0 if j == i else 0.0) for j, v in enumerate(velocity)))[1]
+        for i in range(3)
+    ]
+    system = [[(1.0 if r == c else 0.0) - dt * columns[c][r] for c in range(3)] for r in range(3)]
+    v_x, v_y, yaw_rate = (v + dt * dv for v, dv in zip(velocity, _solve3(system, accel)))
+    new_velocity = jnp.stack([v_x, v_y, yaw_rate])
 
-    phi = state.pose[2]
-    mid_heading = phi + 0.5 * dt * new_velocity[2]
+    mid_heading = state.pose[2] + 0.5 * dt * yaw_rate
     cos_h, sin_h = jnp.cos(mid_heading), jnp.sin(mid_heading)
-    pose = state.pose + dt * jnp.stack(
+    pose = jnp.stack(
         [
-            new_velocity[0] * cos_h - new_velocity[1] * sin_h,
-            new_velocity[0] * sin_h + new_velocity[1] * cos_h,
-            new_velocity[2],
+            state.pose[0] + dt * (v_x * cos_h - v_y * sin_h),
+            state.pose[1] + dt * (v_x * sin_h + v_y * cos_h),
+            state.pose[2] + dt * yaw_rate,
         ]
     )
-    sprocket_angle = state.sprocket_angle + dt * crawler_speed / params.sprocket_radius
-    body_rate = (new_velocity - velocity) / dt
+    sprocket_angle = jnp.stack([state.sprocket_angle[i] + dt * speeds[i] / params.sprocket_radius for i in range(2)])
     specific_force = jnp.stack(
-        [body_rate[0] - new_velocity[1] * new_velocity[2], body_rate[1] + new_velocity[0] * new_velocity[2]]
+        [(v_x - velocity[0]) / dt - v_y * yaw_rate, (v_y - velocity[1]) / dt + v_x * yaw_rate]
     )
     lateral_force, _ = skid_resistance(params, new_velocity)
     output = TrackedOutput(specific_force, driving_force, applied_force, slip, lateral_force)
