@@ -508,3 +508,53 @@ def test_validate_state_names_the_bad_field(field, value):
     with pytest.raises(ParameterError, match=rf"^initial\.{field}: "):
         tracked.validate_state(state)
     assert tracked.validate_state(tracked.rest_state(dtype=F64)) is not None
+
+
+def _batched_crawler_newton():
+    """A fresh jit of the batched crawler Newton solve (re-traced, so it reads the module's tolerance)."""
+
+    def one(params, state, torque, dt):
+        ground = tracked.crawler_ground_speed(params, state.body_velocity)
+        return tracked._crawler_newton(params, state.crawler_speed, ground, torque, dt)
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, None)), static_argnums=3)
+
+
+def _as(dtype, tree):
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype), tree)
+
+
+@pytest.mark.parametrize("dt", [1e-5, 3e-3])
+def test_crawler_newton_result_is_independent_of_the_rest_of_the_batch(dt):
+    # Each crawler stops on its own (tracked._newton): replacing the other half of a float32 batch by other problems,
+    # which need other iteration counts, leaves the first half's speeds bitwise unchanged (same batch shape).
+    params = tracked.default_params("loose_sand", jnp.float32)
+    states, torques, _ = random_crawler_states(np.random.default_rng(7), 2048)
+    others, other_torques, _ = random_crawler_states(np.random.default_rng(99), 2048)
+    mixed = jax.tree.map(lambda a, b: jnp.concatenate([a[:1024], b[1024:]]), states, others)
+    mixed_torques = jnp.concatenate([torques[:1024], other_torques[1024:]])
+    solve = _batched_crawler_newton()
+    alone = np.asarray(solve(params, _as(jnp.float32, states), torques.astype(jnp.float32), dt))
+    together = np.asarray(solve(params, _as(jnp.float32, mixed), mixed_torques.astype(jnp.float32), dt))
+    assert np.array_equal(alone[:1024], together[:1024])
+    assert not np.array_equal(alone[1024:], together[1024:])  # the other half did change
+
+
+@pytest.mark.parametrize("surface", ["concrete", "loose_sand"])
+@pytest.mark.parametrize("dt", [1e-5, 5e-4, 3e-3])
+def test_crawler_newton_stop_is_as_accurate_as_iterating_to_the_limit(surface, dt, monkeypatch):
+    # Against the float64 root of the same float32 inputs, the float32 speeds after the per-element stop (a Newton
+    # step <= 4 ulps) are as accurate as after all 16 iterations (tolerance 0: no element stops early). Both errors
+    # are the float32 rounding of the residual near its root (measured max 0.8e-6 to 4.4e-6 m/s); the stop lands
+    # elsewhere inside that rounding band, measured up to 1.11x the full-iteration error, hence the bound 1.5.
+    params32, params64 = tracked.default_params(surface, jnp.float32), tracked.default_params(surface, F64)
+    states, torques, _ = random_crawler_states(np.random.default_rng(7), 4096)
+    states32, torques32 = _as(jnp.float32, states), torques.astype(jnp.float32)
+    root = np.asarray(_batched_crawler_newton()(params64, _as(F64, states32), torques32.astype(F64), dt))
+    stopped = np.asarray(_batched_crawler_newton()(params32, states32, torques32, dt), np.float64)
+    monkeypatch.setattr(tracked, "NEWTON_TOLERANCE_ULPS", 0)
+    full = np.asarray(_batched_crawler_newton()(params32, states32, torques32, dt), np.float64)
+    assert not np.array_equal(stopped, full)  # the stop changed where the iterations ended
+    stop_error, full_error = np.abs(stopped - root), np.abs(full - root)
+    assert stop_error.max() <= 1.5 * full_error.max()
+    assert np.median(stop_error) <= 1.5 * np.median(full_error) + 1e-12
