@@ -28,6 +28,18 @@ own after a Newton step of at most 4 ulps (:func:`jaxtrack.plants.tracked._newto
 loop trips (9.6 iterations) per sub-step instead of 3.8: kernels per control step 1,833 → 1,356 at batch 2048 on
 one device, forward +13 % at batch 4096 (two back-to-back pairs, 2026-12-16).
 
+Profile of 2026-12-16 evening (one device, batch 2048, ``XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true`` so that
+``jax.profiler`` records every thunk; fusions mapped to source through the dumped HLO's ``op_name``). Kernels cover
+93 % of the wall time on one device. Found and changed: the body update's fused (B, 3) velocity arithmetic, which
+XLA:CPU vectorised along the 3-long axis, took 78 µs per sub-step (~1/8 of it); :func:`jaxtrack.plants.tracked.step`
+now computes the velocity components and the crawler forces as separate scalars (forward +12-14 % in back-to-back
+pairs). Left as they are: the threefry PRNG is lowered on CPU as a rolled 5-trip loop (``jax._src.random``), five
+such loops per control step (tick key, sensor split, three noise draws) with 13 copies per trip, ~60 % of the step's
+~540 copy thunks; registering JAX's unrolled lowering for CPU gave the same bits and +1-6 % (three pairs), not
+worth overriding a private JAX lowering. Tried and dropped: Newton trips of 2 iterations (finer exit, slower: more
+loop overhead); carrying (speed, low, high, done) stacked in one array (3-4x slower: XLA then recomputes the residual
+for every stacked output); fast-math divides (``--xla_cpu_fast_math_honor_division=false``), within the VM's noise.
+
 Arithmetic (:func:`circle_work`, :mod:`jaxtrack.bench_work`; printed after the table): one circle control step of
 one rollout is ~35,300 elementwise arithmetic operations (3,800 of them divides) and ~380 transcendentals, counted
 on the jaxpr with value numbering and the Newton loop at the 9.6 iterations of a 4096-batch (39,600 at the 12
