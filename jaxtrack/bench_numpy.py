@@ -11,7 +11,8 @@ Same algorithm, step by step (see :mod:`jaxtrack.plants.tracked` for the equatio
   iteration with the same iteration limit (:data:`jaxtrack.plants.tracked.CRAWLER_SOLVER_ITERATIONS`), the same
   per-element stop (a Newton step of at most :data:`~jaxtrack.plants.tracked.NEWTON_TOLERANCE_ULPS` ulps freezes
   the element) and the same loop exit (tested every :data:`~jaxtrack.plants.tracked.NEWTON_UNROLL` iterations),
-  the same bracket narrowed at the same kinks, the same start and the same bisection rule; the slope ∂r/∂v that JAX gets from ``jax.jvp`` is written out analytically;
+  the same bracket narrowed at the same kinks, the same start and the same bisection rule; the slope ∂r/∂v that
+  JAX gets from ``jax.jvp`` is written out analytically;
 * body velocities by the same linearly implicit Euler step ν⁺ = ν + h (I − h ∂a/∂ν)⁻¹ a(ν) under the driving force
   the crawler solve balanced; the 3×3 Jacobian ∂a/∂(v_x, v_y, φ̇) that JAX gets from ``jax.jacfwd`` is derived by
   hand (:func:`body_acceleration_and_jacobian`, checked against ``jax.jacfwd`` in ``tests/test_bench.py``) and the

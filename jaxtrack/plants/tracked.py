@@ -260,16 +260,18 @@ def slip_ratio(params: TrackedParams, crawler_speed, ground_speed):
     return jnp.clip((crawler_speed - ground_speed) / denominator, -1.0, 1.0)
 
 
-def normal_forces(params: TrackedParams):
-    """(2,) [N] normal loads N_r, N_l on flat ground."""
-    half_weight = 0.5 * params.mass * params.gravity
-    return jnp.stack([half_weight, half_weight])
+def crawler_normal_force(params: TrackedParams):
+    """[N] normal load N_i = m g / 2 of each crawler on flat ground (the same for both)."""
+    return 0.5 * params.mass * params.gravity
 
 
 def driving_forces(params: TrackedParams, crawler_speed, ground_speed):
-    """(2,) [N] F_dr,i = N_i μ f(λ_i L/K) (eq. 8) and the slip ratios (2,)."""
+    """[N] F_dr,i = N_i μ f(λ_i L/K) (eq. 8) and the slip ratios, for speeds of any broadcastable shapes: (2,) for
+    both crawlers, or one crawler's scalars."""
     slip = slip_ratio(params, crawler_speed, ground_speed)
-    force = track_traction(slip, normal_forces(params), params.friction, params.shear_modulus, params.contact_length)
+    force = track_traction(
+        slip, crawler_normal_force(params), params.friction, params.shear_modulus, params.contact_length
+    )
     return force, slip
 
 
@@ -312,7 +314,7 @@ def _body_acceleration_under_force(params: TrackedParams, body_velocity, force):
     # Per crawler in scalars (no (2,) arrays: under vmap they would be (B, 2), vectorised along the 2-long axis).
     v_x, v_y, yaw_rate = body_velocity[0], body_velocity[1], body_velocity[2]
     half_tread = 0.5 * params.tread
-    resistance_scale = params.rolling_resistance * 0.5 * params.mass * params.gravity  # f_r N_i, N_i = m g / 2
+    resistance_scale = params.rolling_resistance * crawler_normal_force(params)  # f_r N_i
     net = [
         force[i] - resistance_scale * jnp.tanh((v_x + sign * half_tread * yaw_rate) / params.sliding_velocity_scale)
         for i, sign in enumerate((1.0, -1.0))
@@ -372,10 +374,7 @@ def _solve_crawler_speed(params: TrackedParams, crawler_speed, ground_speed, tor
     (:func:`_crawler_newton`) runs both crawlers in one (2, B) array, batch minor: one kernel per operation for
     the pair, half the thunks of two (B,) problems (circle loop at batch 4096: 1.45x the control steps per second).
     """
-    normal = normal_forces(params)
-    problems = [
-        _crawler_problem(params, normal[i], crawler_speed[i], ground_speed[i], torque[i], dt) for i in range(2)
-    ]
+    problems = [_crawler_problem(params, crawler_speed[i], ground_speed[i], torque[i], dt) for i in range(2)]
 
     def residual(speeds):
         return tuple(problem.residual(speed) for problem, speed in zip(problems, speeds))
@@ -398,19 +397,18 @@ class _CrawlerProblem(NamedTuple):
     bracket: Any
 
 
-def _crawler_problem(params: TrackedParams, normal_force, crawler_speed, ground_speed, torque, dt):
+def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque, dt):
     """The scalar backward-Euler residual of one crawler and its Newton start (see :func:`_solve_crawler_speed`).
 
     The motor force is implicit too (its back-EMF line is as stiff as the traction: τ_s/(R² v_0) ≈ 800 N s/m
     against J_c/h ≈ 2.5 N s/m); it is non-increasing in v⁺, so the residual stays increasing.
     """
     mass = crawler_mass(params)
-    traction_bound = normal_force * params.friction
+    traction_bound = crawler_normal_force(params) * params.friction
     force_bound = params.torque_limit / params.sprocket_radius
 
     def residual(speed):
-        slip = slip_ratio(params, speed, ground_speed)
-        force = track_traction(slip, normal_force, params.friction, params.shear_modulus, params.contact_length)
+        force, _ = driving_forces(params, speed, ground_speed)
         applied = motor_force(params, torque, speed)
         return mass * (speed - crawler_speed) / dt - applied + force
 
@@ -464,13 +462,10 @@ def _crawler_newton(params: TrackedParams, crawler_speed, ground_speed, torque, 
 def _pair_newton(params: TrackedParams, crawler_speed, ground_speed, torque, dt):
     """:func:`_newton` on both crawlers: as two scalar problems for one vehicle (as XLA compiles a single vehicle's
     scalars), as one problem on (2, B) arrays from the batching rule; params () or (B,) broadcast elementwise."""
-    normal_force = 0.5 * params.mass * params.gravity  # normal_forces(params), equal for both crawlers
     if jnp.ndim(crawler_speed) == 1:
-        problems = [
-            _crawler_problem(params, normal_force, crawler_speed[i], ground_speed[i], torque[i], dt) for i in range(2)
-        ]
+        problems = [_crawler_problem(params, crawler_speed[i], ground_speed[i], torque[i], dt) for i in range(2)]
         return jnp.stack(_newton(problems, [problem.bracket() for problem in problems], params.slip_velocity_floor))
-    problem = _crawler_problem(params, normal_force, crawler_speed, ground_speed, torque, dt)
+    problem = _crawler_problem(params, crawler_speed, ground_speed, torque, dt)
     return _newton([problem], [problem.bracket()], params.slip_velocity_floor)[0]
 
 
@@ -583,12 +578,7 @@ def step(params: TrackedParams, state: TrackedState, torque, dt) -> tuple[Tracke
     speeds = _solve_crawler_speed(params, state.crawler_speed, ground_speed, torque, dt)
     crawler_speed = jnp.stack(speeds)
     # The forces per crawler in scalars, stacked into (2,) only for the output (see the body update below).
-    normal_force = 0.5 * params.mass * params.gravity  # normal_forces(params), equal for both crawlers
-    slips = [slip_ratio(params, speeds[i], ground_speed[i]) for i in range(2)]
-    forces = [
-        track_traction(slip, normal_force, params.friction, params.shear_modulus, params.contact_length)
-        for slip in slips
-    ]
+    forces, slips = zip(*(driving_forces(params, speeds[i], ground_speed[i]) for i in range(2)))
     applied_force = jnp.stack([motor_force(params, torque[i], speeds[i]) for i in range(2)])
     driving_force, slip = jnp.stack(forces), jnp.stack(slips)
 
