@@ -1,4 +1,5 @@
-"""Small dense linear algebra written out in scalars, for one vehicle's step under ``vmap``.
+"""Small dense linear algebra written out in scalars (elimination for n ≤ ~10, Cramer for 3×3, the 2×2 inverse), for
+one vehicle's step under ``vmap``.
 
 Why not ``jnp.linalg.solve``/``inv``: on the CPU they call LAPACK (``getrf``) through an XLA custom call, which for a
 batch of matrices splits the batch over XLA's intra-op thread pool and blocks its own thread until the pieces are
@@ -53,3 +54,19 @@ def inverse2(matrix):
     (a, b), (c, d) = [[matrix[r, col] for col in range(2)] for r in range(2)]
     determinant = a * d - b * c
     return jnp.stack([jnp.stack([d, -b]), jnp.stack([-c, a])]) / determinant
+
+
+def solve3(matrix, rhs):
+    """Solve a 3×3 linear system by Cramer's rule, written out in scalars (fuses and vectorises under vmap).
+
+    ``matrix`` is indexable as ``matrix[r][c]`` and ``rhs[r]`` (arrays or nested sequences of scalars); returns the
+    solution as a tuple of three scalars, so that under ``vmap`` each is a (B,) array (a (B, 3) result would be
+    vectorised along its 3-long axis by XLA:CPU)."""
+    (a, b, c), (d, e, f), (g, h, i) = [[matrix[r][col] for col in range(3)] for r in range(3)]
+    x, y, z = rhs[0], rhs[1], rhs[2]
+    cofactor_a, cofactor_b, cofactor_c = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * cofactor_a + b * cofactor_b + c * cofactor_c
+    x0 = x * cofactor_a + b * (f * z - y * i) + c * (y * h - e * z)
+    x1 = a * (y * i - f * z) + x * cofactor_b + c * (d * z - y * g)
+    x2 = a * (e * z - y * h) + b * (y * g - d * z) + x * cofactor_c
+    return x0 / det, x1 / det, x2 / det

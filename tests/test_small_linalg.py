@@ -1,4 +1,4 @@
-"""``jaxtrack.small_linalg``: the written-out solve and 2×2 inverse against LAPACK, their derivatives, and the
+"""``jaxtrack.small_linalg``: the written-out solves and 2×2 inverse against LAPACK, their derivatives, and the
 closed loops free of LAPACK calls (LAPACK's batched solve deadlocked the rover loop sharded over two host devices)."""
 
 import jax
@@ -25,6 +25,19 @@ def test_solve_matches_lapack_within_the_conditioning_bound():
         reference = np.linalg.solve(a, b)
         bound = 16 * np.linalg.cond(a) * np.finfo(np.float64).eps * np.max(np.abs(reference))
         assert np.max(np.abs(x - reference)) <= bound, (trial, n)
+
+
+def test_solve3_matches_lapack_within_the_conditioning_bound():
+    # Cramer's rule is not backward stable in general, but for the well-conditioned I − h J of the plant step it
+    # is as good as elimination; over random well- and moderately conditioned systems the same bound as above holds.
+    rng = np.random.default_rng(1)
+    for trial in range(100):
+        a = np.eye(3) + rng.normal(scale=0.5, size=(3, 3))
+        b = rng.normal(size=3)
+        x = np.asarray(small_linalg.solve3(jnp.asarray(a, F64), jnp.asarray(b, F64)))
+        reference = np.linalg.solve(a, b)
+        bound = 16 * np.linalg.cond(a) * np.finfo(np.float64).eps * np.max(np.abs(reference))
+        assert np.max(np.abs(x - reference)) <= bound, trial
 
 
 def test_solve_derivative_and_batching():

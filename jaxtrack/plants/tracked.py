@@ -82,6 +82,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxtrack import small_linalg
 from jaxtrack.errors import ParameterError, check_ranges, fill_defaults
 from jaxtrack.terrain import track_traction
 
@@ -547,22 +548,6 @@ def _newton(problems, starts, scale):
     return tuple(carry[0] for carry in carries)
 
 
-def _solve3(matrix, rhs):
-    """Solve a 3×3 linear system by Cramer's rule, written out in scalars (fuses and vectorises under vmap).
-
-    ``matrix`` is indexable as ``matrix[r][c]`` and ``rhs[r]`` (arrays or nested sequences of scalars); returns the
-    solution as a tuple of three scalars, so that under ``vmap`` each is a (B,) array (a (B, 3) result would be
-    vectorised along its 3-long axis by XLA:CPU)."""
-    (a, b, c), (d, e, f), (g, h, i) = [[matrix[r][col] for col in range(3)] for r in range(3)]
-    x, y, z = rhs[0], rhs[1], rhs[2]
-    cofactor_a, cofactor_b, cofactor_c = e * i - f * h, f * g - d * i, d * h - e * g
-    det = a * cofactor_a + b * cofactor_b + c * cofactor_c
-    x0 = x * cofactor_a + b * (f * z - y * i) + c * (y * h - e * z)
-    x1 = a * (y * i - f * z) + x * cofactor_b + c * (d * z - y * g)
-    x2 = a * (e * z - y * h) + b * (y * g - d * z) + x * cofactor_c
-    return x0 / det, x1 / det, x2 / det
-
-
 def step(params: TrackedParams, state: TrackedState, torque, dt) -> tuple[TrackedState, TrackedOutput]:
     """Advance one vehicle by one plant sub-step of ``dt`` [s] under zero-order-hold torques (2,) [N m].
 
@@ -597,7 +582,7 @@ def step(params: TrackedParams, state: TrackedState, torque, dt) -> tuple[Tracke
         for i in range(3)
     ]
     system = [[(1.0 if r == c else 0.0) - dt * columns[c][r] for c in range(3)] for r in range(3)]
-    v_x, v_y, yaw_rate = (v + dt * dv for v, dv in zip(velocity, _solve3(system, accel)))
+    v_x, v_y, yaw_rate = (v + dt * dv for v, dv in zip(velocity, small_linalg.solve3(system, accel)))
     new_velocity = jnp.stack([v_x, v_y, yaw_rate])
 
     mid_heading = state.pose[2] + 0.5 * dt * yaw_rate
