@@ -810,9 +810,10 @@ def run_rover(settings: Settings, log=None) -> list[dict]:
 # --------------------------------------------------------------------------------------------------------------
 # Arithmetic work per control step and the compute bound it sets (jaxtrack.bench_work)
 
-# Loop trips of 4 Newton iterations per plant sub-step that a 4096-batch circle rollout takes on average (jax.profiler
-# thunk counts, 2026-12-16: 14.4 trips per control step of 6 sub-steps; tracked._newton's per-element stop).
-NEWTON_TRIPS_MEASURED = 2.4
+# Loop trips of 4 Newton iterations per plant sub-step that a 4096-batch circle rollout of 100 control steps takes on
+# average (the Newton loop's final count read back with jax.debug.callback, 2026-12-16: 2.17 over 600 sub-steps, 2.56
+# before the band test of tracked._newton; 2.4 by jax.profiler thunk counts before that).
+NEWTON_TRIPS_MEASURED = 2.17
 
 
 def circle_work(built, steps_per_s: float = STEPS_TARGET) -> dict:

@@ -9,8 +9,9 @@ Same algorithm, step by step (see :mod:`jaxtrack.plants.tracked` for the equatio
 
 * crawler speeds by backward Euler with frozen ground speeds, solved by the same bracketed, safeguarded Newton
   iteration with the same iteration limit (:data:`jaxtrack.plants.tracked.CRAWLER_SOLVER_ITERATIONS`), the same
-  per-element stop (a Newton step of at most :data:`~jaxtrack.plants.tracked.NEWTON_TOLERANCE_ULPS` ulps freezes
-  the element) and the same loop exit (tested every :data:`~jaxtrack.plants.tracked.NEWTON_UNROLL` iterations),
+  per-element stop (a Newton step of at most :data:`~jaxtrack.plants.tracked.NEWTON_TOLERANCE_ULPS` ulps, or a
+  bracket within that or :data:`~jaxtrack.plants.tracked.NEWTON_BAND_ULPS` ulps of the residual's band,
+  freezes the element) and the same loop exit (tested every :data:`~jaxtrack.plants.tracked.NEWTON_UNROLL` iterations),
   the same bracket narrowed at the same kinks, the same start and the same bisection rule; the slope ∂r/∂v that
   JAX gets from ``jax.jvp`` is written out analytically;
 * body velocities by the same linearly implicit Euler step ν⁺ = ν + h (I − h ∂a/∂ν)⁻¹ a(ν) under the driving force
@@ -39,6 +40,7 @@ import numpy as np
 from jaxtrack.plants.tracked import (
     CRAWLER_SOLVER_ITERATIONS,
     LATERAL_QUADRATURE_NODES,
+    NEWTON_BAND_ULPS,
     NEWTON_TOLERANCE_ULPS,
     NEWTON_UNROLL,
 )
@@ -260,7 +262,9 @@ def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, torque, dt):
         low = np.where((value <= 0) & (kink > low), kink, low)
         high = np.where((value >= 0) & (kink < high), kink, high)
     speed = np.where(value <= 0, low, high)  # value = r(v_g): the root is on the concave side when <= 0
+    band = 2.0 * (np.abs(crawler_speed) + dt * (force_bound + c.bound_2) / mass)  # M h / J_c (tracked._crawler_problem)
     tolerance_factor = NEWTON_TOLERANCE_ULPS * np.finfo(speed.dtype).eps
+    resolution = NEWTON_BAND_ULPS * np.finfo(speed.dtype).eps * band
     done = np.zeros(speed.shape, bool)
     for iteration in range(CRAWLER_SOLVER_ITERATIONS):
         # tracked._newton's exit: checked once per trip of NEWTON_UNROLL iterations, when every element has stopped.
@@ -274,7 +278,7 @@ def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, torque, dt):
         inside = (candidate >= new_low) & (candidate <= new_high) & (np.abs(step) < new_high - new_low)
         new_speed = np.where(inside, candidate, 0.5 * (new_low + new_high))
         tolerance = tolerance_factor * np.maximum(np.abs(new_speed), c.floor_2)
-        converged = (inside & (np.abs(step) <= tolerance)) | (new_high - new_low <= tolerance)
+        converged = (inside & (np.abs(step) <= tolerance)) | (new_high - new_low <= np.maximum(tolerance, resolution))
         # An element that has stopped keeps its speed and bracket (tracked._newton's per-element freeze).
         speed = np.where(done, speed, new_speed)
         low = np.where(done, low, new_low)

@@ -544,7 +544,7 @@ def test_crawler_newton_result_is_independent_of_the_rest_of_the_batch(dt):
 @pytest.mark.parametrize("dt", [1e-5, 5e-4, 3e-3])
 def test_crawler_newton_stop_is_as_accurate_as_iterating_to_the_limit(surface, dt, monkeypatch):
     # Against the float64 root of the same float32 inputs, the float32 speeds after the per-element stop (a Newton
-    # step <= 4 ulps) are as accurate as after all 16 iterations (tolerance 0: no element stops early). Both errors
+    # step <= 4 ulps, or a bracket within 1 ulp of the residual's band) are as accurate as after all 16 iterations (tolerance 0: no element stops early). Both errors
     # are the float32 rounding of the residual near its root (measured max 0.8e-6 to 4.4e-6 m/s); the stop lands
     # elsewhere inside that rounding band, measured up to 1.11x the full-iteration error, hence the bound 1.5.
     params32, params64 = tracked.default_params(surface, jnp.float32), tracked.default_params(surface, F64)
@@ -553,8 +553,69 @@ def test_crawler_newton_stop_is_as_accurate_as_iterating_to_the_limit(surface, d
     root = np.asarray(_batched_crawler_newton()(params64, _as(F64, states32), torques32.astype(F64), dt))
     stopped = np.asarray(_batched_crawler_newton()(params32, states32, torques32, dt), np.float64)
     monkeypatch.setattr(tracked, "NEWTON_TOLERANCE_ULPS", 0)
+    monkeypatch.setattr(tracked, "NEWTON_BAND_ULPS", 0)
     full = np.asarray(_batched_crawler_newton()(params32, states32, torques32, dt), np.float64)
     assert not np.array_equal(stopped, full)  # the stop changed where the iterations ended
     stop_error, full_error = np.abs(stopped - root), np.abs(full - root)
     assert stop_error.max() <= 1.5 * full_error.max()
     assert np.median(stop_error) <= 1.5 * np.median(full_error) + 1e-12
+
+
+def _spinning_problems(count: int):
+    """Float32 crawler problems on the traction law's sliding plateau (spinning up from rest or from a slipping
+    speed, μ 0.3–0.9, τ 0.2–1 N m), where the residual is flat (slope ≈ J_c/h) and its rounding dithers Newton."""
+    rng = np.random.default_rng(0)
+    friction = rng.uniform(0.3, 0.9, count)
+    torque = rng.uniform(0.2, 1.0, count)
+    ground = np.where(rng.random(count) < 0.5, 0.0, rng.uniform(0.0, 0.3, count))
+    speed = ground + np.where(rng.random(count) < 0.5, 0.0, rng.uniform(0.0, 0.3, count))
+    pair = lambda x: np.stack([x, -x], 1).astype(np.float32)  # noqa: E731  (both crawlers, mirrored)
+    return friction.astype(np.float32), pair(speed), pair(ground), pair(torque)
+
+
+def test_crawler_newton_stops_where_the_residual_is_flat(monkeypatch):
+    # On the sliding plateau a float32 Newton step is the residual's rounding over its small slope, a few ulps of
+    # v⁺ or more, and the iterates cycle across the root, the bracket closing on them, until the iteration limit.
+    # The band test (NEWTON_BAND_ULPS: a bracket narrower than the residual's rounding band) stops them: one
+    # iteration past the limit of 16 changes nothing in the NumPy twin (336 of 65536 still moved without the test)
+    # and changes fewer JAX speeds than without it (measured 8 against 38: the 8 creep by steps inside the band
+    # without closing the bracket, see tracked._newton). Every speed, stopped or not, is within the band of the
+    # float64 root.
+    from jaxtrack import bench_numpy
+
+    friction, speed, ground, torque = _spinning_problems(1 << 15)
+    dt = 5e-4
+    monkeypatch.setattr(tracked, "NEWTON_UNROLL", 1)
+    params = tracked.default_params("loose_sand", jnp.float32)
+    axes = tracked.TrackedParams(*[None] * len(tracked.TrackedParams._fields))._replace(friction=0)
+
+    def solve_jax(limit, dtype=jnp.float32):
+        monkeypatch.setattr(tracked, "CRAWLER_SOLVER_ITERATIONS", limit)
+        batch_params = _as(dtype, params)._replace(friction=jnp.asarray(friction, dtype))
+        solve = jax.jit(jax.vmap(tracked._crawler_newton, in_axes=(axes, 0, 0, 0, None)), static_argnums=4)
+        return np.asarray(solve(batch_params, *(jnp.asarray(x, dtype) for x in (speed, ground, torque)), dt))
+
+    def solve_numpy(limit):
+        monkeypatch.setattr(bench_numpy, "CRAWLER_SOLVER_ITERATIONS", limit)
+        constants = bench_numpy.PlantConstants(params._replace(friction=friction), np.dtype(np.float32))
+        return bench_numpy.solve_crawler_speed(constants, speed, ground, torque, np.float32(dt))
+
+    def moving(band_ulps):
+        monkeypatch.setattr(tracked, "NEWTON_BAND_ULPS", band_ulps)
+        monkeypatch.setattr(bench_numpy, "NEWTON_BAND_ULPS", band_ulps)
+        jax_speed = solve_jax(16)
+        return (
+            np.count_nonzero(jax_speed != solve_jax(17)),
+            np.count_nonzero(solve_numpy(16) != solve_numpy(17)),
+            jax_speed,
+        )
+
+    jax_without, numpy_without, _ = moving(0)
+    jax_with, numpy_with, jax_speed = moving(1)
+    assert numpy_without > 0 and numpy_with == 0
+    assert jax_with < jax_without
+    # The band M h/J_c = 2 (|v| + h (τ_max/R + N μ)/J_c), in float32 ulps.
+    crawler_mass = float(params.motor_inertia / params.sprocket_radius**2)
+    bounds = float(params.torque_limit / params.sprocket_radius) + 0.5 * float(params.mass * params.gravity) * friction
+    band = 2.0 * (np.abs(speed) + dt * bounds[:, None] / crawler_mass) * np.finfo(np.float32).eps
+    assert np.all(np.abs(jax_speed - solve_jax(16, F64)) <= band)

@@ -90,6 +90,7 @@ LATERAL_QUADRATURE_NODES = 8
 CRAWLER_SOLVER_ITERATIONS = 16
 NEWTON_UNROLL = 4  # Newton iterations per loop trip (fewer loop-carried copies; the early exit is tested per trip)
 NEWTON_TOLERANCE_ULPS = 4  # an element stops after a Newton step of at most this many ulps of max(|v⁺|, ε)
+NEWTON_BAND_ULPS = 1  # ... or once its bracket is within this many ulps of the residual's rounding band (see _newton)
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(LATERAL_QUADRATURE_NODES)
 
 
@@ -414,7 +415,10 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         return mass * (speed - crawler_speed) / dt - applied + force
 
     def bracket():
-        """(guess, low, high): the bracket narrowed at the kinks and the monotone Newton start."""
+        """(guess, low, high, band): the bracket narrowed at the kinks, the monotone Newton start, and the
+        residual's rounding scale as a speed, band = M h/J_c [m/s]: M = 2 (J_c |v|/h + τ_max/R + N μ) bounds the sum
+        of the residual's terms' magnitudes |J_c v⁺/h| + |J_c v/h| + |F_mt| + |F_dr| for any v⁺ in the initial
+        bracket (so ulps of M bound its rounding error), and J_c/h is its smallest slope (:func:`_newton`)."""
         low = crawler_speed - dt * (force_bound + traction_bound) / mass
         high = crawler_speed + dt * (force_bound + traction_bound) / mass
         # The motor lines' kinks (where the back-EMF line meets the commanded or the current-limited torque) bend
@@ -442,8 +446,9 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
             value = residual(kink)
             low = jnp.where((value <= 0) & (kink > low), kink, low)
             high = jnp.where((value >= 0) & (kink < high), kink, high)
+        band = 2.0 * (jnp.abs(crawler_speed) + dt * (force_bound + traction_bound) / mass)
         # ``value`` is r(v_g) here (last point): the root lies on the concave side when it is <= 0.
-        return jnp.where(value <= 0, low, high), low, high
+        return jnp.where(value <= 0, low, high), low, high, band
 
     return _CrawlerProblem(residual, bracket)
 
@@ -486,7 +491,8 @@ def _crawler_newton_batched(axis_size, in_batched, params, crawler_speed, ground
 
 
 def _newton(problems, starts, scale):
-    """Safeguarded Newton iterations on each problem from its (guess, low, high), elementwise; returns the speeds.
+    """Safeguarded Newton iterations on each problem from its (guess, low, high, band), elementwise; returns the
+    speeds.
 
     One iteration: r, r' = jvp of the residual; step = r/r'; the bracket end on the side of r's sign moves to the
     iterate (r' ≥ J_c/h > 0, so sign(step) = sign(r), and the step's sign is tested); the Newton point is taken when
@@ -494,18 +500,39 @@ def _newton(problems, starts, scale):
 
     Each element stops on its own (it is frozen: later iterations leave its speed unchanged) after the first
     iteration whose Newton step was taken and no longer than :data:`NEWTON_TOLERANCE_ULPS` units in the last place
-    of ``max(|v⁺|, scale)`` (``scale`` = the slip-velocity floor ε), or whose bracket has shrunk to that width.
-    Newton converges quadratically here, so the step before the last is already at rounding level; without this
-    test float32 iterates dither by a few ulps until the iteration limit. An element's result depends on its own
-    iterates only, so it is the same in any batch (chunk size and device count change nothing); the loop runs in
-    trips of :data:`NEWTON_UNROLL` iterations while any element of the batch (under ``vmap``: any crawler of any
-    rollout) is still moving, at most :data:`CRAWLER_SOLVER_ITERATIONS` iterations. An element that does not
-    converge within the limit keeps its last iterate, which the bracket keeps within the root's sign change.
+    of ``max(|v⁺|, scale)`` (``scale`` = the slip-velocity floor ε), or whose bracket has shrunk to that width or to
+    :data:`NEWTON_BAND_ULPS` ulps of ``band``. ``band`` = M h/J_c is the residual's scale M (a bound on the sum of
+    its terms' magnitudes, the scale of its rounding error; :func:`_crawler_problem`) over its smallest slope
+    J_c/h: a bracket that narrow holds the residual's rounding band, and no point in it is a better root in this
+    precision than another. Newton converges quadratically here, so the step before the last is already at
+    rounding level; without these tests float32 iterates dither by a few ulps until the iteration limit.
+
+    The band test is for the flat pieces of the residual. On the sliding plateau of the traction law its slope is
+    barely J_c/h; the rounding of r (an ulp of the ~10 N forces, 1e-6 N) divided by it is a Newton "step" of
+    3e-7 m/s, above 4 ulps of a 0.4 m/s speed (2e-7 m/s), and the iterates cycle across the root with the bracket
+    closing on them. Measured at batch 4096 on the circle loop: the NumPy twin had some element run all 16
+    iterations in 331 of 600 sub-steps (none with the band test, 52 sub-steps needing a 9th iteration); the JAX
+    loop ran 2.56 trips per sub-step on average, 2.17 with the band test. Monotone Newton steps approach the root
+    from one side and leave the bracket wide, so the band test does not cut them short (the float64-root tests
+    in ``tests/test_tracked_plant.py``). What it does not catch: an iterate that creeps towards the root by steps
+    inside the band without crossing it (8 of the 65,536 spinning-up problems of the test, in JAX's rounding); it
+    stops at the iteration limit, within the band. Tests that catch creep were measured and not kept: |r| ≤ ulps·M
+    per iteration, or the step tolerance raised to ulps·M/r' (2.0 trips on the circle loop), make XLA:CPU
+    re-evaluate the residual in the fusions that carry the stop flag (the crawler loop 13–24 % slower); a stall
+    test (a step inside the band that did not halve) saved 0.05 trips but cost a carried step and up to 8 % of the
+    crawler loop's speed.
+
+    An element's result depends on its own iterates only, so it is the same in any batch (chunk size and device
+    count change nothing); the loop runs in trips of :data:`NEWTON_UNROLL` iterations while any element of the
+    batch (under ``vmap``: any crawler of any rollout) is still moving, at most :data:`CRAWLER_SOLVER_ITERATIONS`
+    iterations. An element that does not converge within the limit keeps its last iterate, which the bracket keeps
+    within the root's sign change.
     """
     dtype = jnp.result_type(starts[0][0])
     tolerance_factor = NEWTON_TOLERANCE_ULPS * jnp.finfo(dtype).eps
+    band_factor = NEWTON_BAND_ULPS * jnp.finfo(dtype).eps
 
-    def newton(problem, carry):
+    def newton(problem, resolution, carry):
         speed, low, high, done = carry
         value, slope = jax.jvp(problem.residual, (speed,), (jnp.ones_like(speed),))
         step = value / slope
@@ -516,7 +543,7 @@ def _newton(problems, starts, scale):
         inside = (candidate >= new_low) & (candidate <= new_high) & (jnp.abs(step) < new_high - new_low)
         new_speed = jnp.where(inside, candidate, 0.5 * (new_low + new_high))
         tolerance = tolerance_factor * jnp.maximum(jnp.abs(new_speed), scale)
-        converged = (inside & (jnp.abs(step) <= tolerance)) | (new_high - new_low <= tolerance)
+        converged = (inside & (jnp.abs(step) <= tolerance)) | (new_high - new_low <= jnp.maximum(tolerance, resolution))
         return (
             jnp.where(done, speed, new_speed),
             jnp.where(done, low, new_low),
@@ -526,7 +553,7 @@ def _newton(problems, starts, scale):
 
     def block(carries):
         for _ in range(NEWTON_UNROLL):
-            carries = tuple(newton(problem, carry) for problem, carry in zip(problems, carries))
+            carries = tuple(newton(*args) for args in zip(problems, resolutions, carries))
         return carries
 
     def cond(state):
@@ -542,8 +569,9 @@ def _newton(problems, starts, scale):
         raise ValueError("CRAWLER_SOLVER_ITERATIONS must be a multiple of NEWTON_UNROLL")
     initial = (
         jnp.zeros((), jnp.int32),
-        tuple((*start, jnp.zeros(jnp.shape(start[0]), bool)) for start in starts),
+        tuple((*start[:3], jnp.zeros(jnp.shape(start[0]), bool)) for start in starts),
     )
+    resolutions = [band_factor * start[3] for start in starts]
     _, carries = jax.lax.while_loop(cond, body, initial)
     return tuple(carry[0] for carry in carries)
 
