@@ -279,10 +279,10 @@ def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, torque, dt):
         new_speed = np.where(inside, candidate, 0.5 * (new_low + new_high))
         tolerance = tolerance_factor * np.maximum(np.abs(new_speed), c.floor_2)
         converged = (inside & (np.abs(step) <= tolerance)) | (new_high - new_low <= np.maximum(tolerance, resolution))
-        # An element that has stopped keeps its speed and bracket (tracked._newton's per-element freeze).
+        # An element that has stopped keeps its speed (tracked._newton's per-element freeze; its bracket is not read
+        # again for its result).
         speed = np.where(done, speed, new_speed)
-        low = np.where(done, low, new_low)
-        high = np.where(done, high, new_high)
+        low, high = new_low, new_high
         done = done | converged
     return speed
 

@@ -544,12 +544,10 @@ def _newton(problems, starts, scale):
         new_speed = jnp.where(inside, candidate, 0.5 * (new_low + new_high))
         tolerance = tolerance_factor * jnp.maximum(jnp.abs(new_speed), scale)
         converged = (inside & (jnp.abs(step) <= tolerance)) | (new_high - new_low <= jnp.maximum(tolerance, resolution))
-        return (
-            jnp.where(done, speed, new_speed),
-            jnp.where(done, low, new_low),
-            jnp.where(done, high, new_high),
-            done | converged,
-        )
+        # Only the speed is frozen: a stopped element's bracket is not read again for its result (``done`` stays set),
+        # and without its selects XLA:CPU no longer re-derives the frozen brackets in every later iteration's fusions
+        # (measured: crawler loop +13-24 % at batch 2048 on one device).
+        return jnp.where(done, speed, new_speed), new_low, new_high, done | converged
 
     def block(carries):
         for _ in range(NEWTON_UNROLL):
