@@ -544,9 +544,10 @@ def test_crawler_newton_result_is_independent_of_the_rest_of_the_batch(dt):
 @pytest.mark.parametrize("dt", [1e-5, 5e-4, 3e-3])
 def test_crawler_newton_stop_is_as_accurate_as_iterating_to_the_limit(surface, dt, monkeypatch):
     # Against the float64 root of the same float32 inputs, the float32 speeds after the per-element stop (a Newton
-    # step <= 4 ulps, or a bracket within 1 ulp of the residual's band) are as accurate as after all 16 iterations (tolerance 0: no element stops early). Both errors
-    # are the float32 rounding of the residual near its root (measured max 0.8e-6 to 4.4e-6 m/s); the stop lands
-    # elsewhere inside that rounding band, measured up to 1.11x the full-iteration error, hence the bound 1.5.
+    # step <= 4 ulps, or a bracket within 1 ulp of the residual's band) are as accurate as after all 16 iterations
+    # (tolerances 0: no element stops early). Both errors are the float32 rounding of the residual near its root
+    # (measured max 0.7e-6 to 4.7e-6 m/s); the stop lands elsewhere inside that rounding band, measured up to 1.19x
+    # the full-iteration error (1.11x before the band test), hence the bound 1.5.
     params32, params64 = tracked.default_params(surface, jnp.float32), tracked.default_params(surface, F64)
     states, torques, _ = random_crawler_states(np.random.default_rng(7), 4096)
     states32, torques32 = _as(jnp.float32, states), torques.astype(jnp.float32)
