@@ -246,8 +246,8 @@ def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, torque, dt):
         return value, (mass / dt + d_force - d_applied if derivative else None)
 
     force_bound = c.torque_limit_2 / c.sprocket_radius_2
-    low = crawler_speed - dt * (force_bound + c.bound_2) / mass
-    high = crawler_speed + dt * (force_bound + c.bound_2) / mass
+    reach_of_forces = dt * (force_bound + c.bound_2) / mass
+    low, high = crawler_speed - reach_of_forces, crawler_speed + reach_of_forces
     effective = np.clip(torque, -c.torque_limit_2, c.torque_limit_2)
     beyond = c.no_load_speed_2 * (1.0 + c.torque_limit_2 / c.stall_torque_2)
     motor_kinks = (
@@ -262,7 +262,7 @@ def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, torque, dt):
         low = np.where((value <= 0) & (kink > low), kink, low)
         high = np.where((value >= 0) & (kink < high), kink, high)
     speed = np.where(value <= 0, low, high)  # value = r(v_g): the root is on the concave side when <= 0
-    band = 2.0 * (np.abs(crawler_speed) + dt * (force_bound + c.bound_2) / mass)  # M h / J_c (tracked._crawler_problem)
+    band = 2.0 * (np.abs(crawler_speed) + reach_of_forces)  # M h / J_c (tracked._crawler_problem)
     tolerance_factor = NEWTON_TOLERANCE_ULPS * np.finfo(speed.dtype).eps
     resolution = NEWTON_BAND_ULPS * np.finfo(speed.dtype).eps * band
     done = np.zeros(speed.shape, bool)

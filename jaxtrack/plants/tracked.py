@@ -419,8 +419,8 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         residual's rounding scale as a speed, band = M h/J_c [m/s]: M = 2 (J_c |v|/h + τ_max/R + N μ) bounds the sum
         of the residual's terms' magnitudes |J_c v⁺/h| + |J_c v/h| + |F_mt| + |F_dr| for any v⁺ in the initial
         bracket (so ulps of M bound its rounding error), and J_c/h is its smallest slope (:func:`_newton`)."""
-        low = crawler_speed - dt * (force_bound + traction_bound) / mass
-        high = crawler_speed + dt * (force_bound + traction_bound) / mass
+        reach_of_forces = dt * (force_bound + traction_bound) / mass  # |v⁺ − v| ≤ h (τ_max/R + N μ)/J_c
+        low, high = crawler_speed - reach_of_forces, crawler_speed + reach_of_forces
         # The motor lines' kinks (where the back-EMF line meets the commanded or the current-limited torque) bend
         # the residual convex; the bracket is narrowed at them first, so that Newton starts in a kink-free piece.
         effective = jnp.clip(torque, -params.torque_limit, params.torque_limit)
@@ -446,7 +446,7 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
             value = residual(kink)
             low = jnp.where((value <= 0) & (kink > low), kink, low)
             high = jnp.where((value >= 0) & (kink < high), kink, high)
-        band = 2.0 * (jnp.abs(crawler_speed) + dt * (force_bound + traction_bound) / mass)
+        band = 2.0 * (jnp.abs(crawler_speed) + reach_of_forces)
         # ``value`` is r(v_g) here (last point): the root lies on the concave side when it is <= 0.
         return jnp.where(value <= 0, low, high), low, high, band
 
