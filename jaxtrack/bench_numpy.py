@@ -419,16 +419,13 @@ def encoder(p, angle, dtype):
 def sensors_step(p, s: SensorState, state: PlantState, output: PlantOutput, time, rng, dtype):
     """Sample every sensor at ``time`` (``jaxtrack.sensors.step``); returns (state, :class:`Measurement`)."""
     batch = state.x.shape[0]
+    noise = rng.standard_normal((batch, 5), dtype)  # gyro, accel x/y, camera x/y: one draw, as the JAX step
     encoder_angle = encoder(p, state.sprocket_angle, dtype)
-    gyro = state.wz + s.gyro_bias + _param(p, "gyro_noise_std", dtype) * rng.standard_normal(batch, dtype)
-    accel = output.specific_force + s.accel_bias + _pair(_param(p, "accel_noise_std", dtype)) * rng.standard_normal(
-        (batch, 2), dtype
-    )
+    gyro = state.wz + s.gyro_bias + _param(p, "gyro_noise_std", dtype) * noise[:, 0]
+    accel = output.specific_force + s.accel_bias + _pair(_param(p, "accel_noise_std", dtype)) * noise[:, 1:3]
     frame = np.floor(time * _param(p, "camera_rate", dtype) + 1e-6).astype(np.int32)
     fresh = frame > s.camera_frame
-    new_position = np.stack([state.x, state.y], axis=-1) + _pair(
-        _param(p, "camera_noise_std", dtype)
-    ) * rng.standard_normal((batch, 2), dtype)
+    new_position = np.stack([state.x, state.y], axis=-1) + _pair(_param(p, "camera_noise_std", dtype)) * noise[:, 3:5]
     camera = np.where(fresh[:, None], new_position, s.camera_position)
     new_state = s._replace(camera_position=camera, camera_frame=np.maximum(frame, s.camera_frame))
     return new_state, Measurement(encoder_angle, gyro, accel, camera, fresh.astype(dtype), s.gyro_offset)

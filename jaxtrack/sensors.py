@@ -158,18 +158,18 @@ def step(params: SensorParams, state: SensorState, plant_state, plant_output, ti
       (new :class:`SensorState`, :class:`Measurement`).
     """
     dtype = plant_state.pose.dtype
-    k_gyro, k_accel, k_camera = jax.random.split(key, 3)
+    # One draw of all five white-noise samples (gyro, accel x/y, camera x/y) from this tick's key. On XLA:CPU each
+    # ``jax.random`` call is its own rolled threefry loop (a while loop of small kernels); the former split into
+    # three keys and three draws took about 15 % of the circle loop's step (without any noise it ran 17 % faster),
+    # the single draw about half that (circle loop +3–5 %, 2026-12-17, batch 2048 and 4096).
+    noise = jax.random.normal(key, (5,), dtype)
     encoder = quantise_angle(plant_state.sprocket_angle, params.counts_per_rev)
-    gyro = plant_state.body_velocity[2] + state.gyro_bias + params.gyro_noise_std * jax.random.normal(k_gyro, (), dtype)
-    accel = (
-        plant_output.specific_force
-        + state.accel_bias
-        + params.accel_noise_std * jax.random.normal(k_accel, (2,), dtype)
-    )
+    gyro = plant_state.body_velocity[2] + state.gyro_bias + params.gyro_noise_std * noise[0]
+    accel = plant_output.specific_force + state.accel_bias + params.accel_noise_std * noise[1:3]
     # Small tolerance so that a tick landing exactly on a frame time (in floating point) takes that frame.
     frame = jnp.floor(time * params.camera_rate + 1e-6).astype(jnp.int32)
     fresh = frame > state.camera_frame
-    new_position = plant_state.pose[:2] + params.camera_noise_std * jax.random.normal(k_camera, (2,), dtype)
+    new_position = plant_state.pose[:2] + params.camera_noise_std * noise[3:5]
     camera = jnp.where(fresh, new_position, state.camera_position)
     new_state = state._replace(camera_position=camera, camera_frame=jnp.maximum(frame, state.camera_frame))
     return new_state, Measurement(encoder, gyro, accel, camera, fresh.astype(dtype), state.gyro_offset)
