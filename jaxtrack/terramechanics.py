@@ -67,6 +67,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxtrack import fastmath
 from jaxtrack.errors import ParameterError, check_ranges
 
 QUADRATURE_NODES = 24  # Gauss–Legendre nodes per contact region (front and rear)
@@ -304,7 +305,7 @@ def exit_angle(soil_params: SoilParams, entry_angle):
     ratio = soil_params.rear_ratio
     positive = ratio > 0
     root = jnp.where(positive, jnp.sqrt(jnp.where(positive, ratio, 1.0)), 0.0)  # gradient 0 at λ = 0
-    return -2.0 * jnp.arcsin(root * jnp.sin(0.5 * entry_angle))
+    return -2.0 * jnp.arcsin(root * fastmath.sin(0.5 * entry_angle))  # fastmath: fused per node, see contact_forces
 
 
 def _odd_janosi(displacement, modulus):
@@ -348,18 +349,20 @@ def contact_forces(soil_params: SoilParams, wheel_params: WheelParams, entry_ang
     offset = front_span * grading
     theta = jnp.concatenate([theta1 - offset, theta2 + (theta_m - theta2) * grading])
     weight = jnp.concatenate([front_span * weights, (theta_m - theta2) * weights])
-    stress_offset = jnp.concatenate([offset, offset])
-    cosine_gap = 2.0 * jnp.sin(theta1 - 0.5 * stress_offset) * jnp.sin(0.5 * stress_offset)
+    # Sines and cosines by fastmath (vectorised on XLA:CPU, where jnp.sin/cos are scalar calls; within 2 ulps on
+    # these angles, |θ| ≤ π/2). The front and rear stresses share the offsets, so sin(θ₁ − δ/2) and sin(δ/2) are
+    # evaluated once per node pair.
+    sin_mid, cos_mid = fastmath.sincos(theta1 - 0.5 * offset)
+    sin_half = fastmath.sin(0.5 * offset)
+    cosine_gap = jnp.concatenate([2.0 * sin_mid * sin_half] * 2)  # cos(θ₁ − δ) − cos θ₁, front and rear
     cosine_gap = jnp.maximum(cosine_gap, jnp.finfo(dtype).tiny)
-    normal = stiffness * cosine_gap**exponent
+    normal = stiffness * fastmath.positive_power(cosine_gap, exponent)
 
     # Shear displacement (θ₁ − θ computed from the node offsets: exact near θ₁, no cancellation).
     travelled = jnp.concatenate([offset, theta1 - theta[QUADRATURE_NODES:]])  # θ₁ − θ
+    sin_theta, cos_theta = fastmath.sincos(theta)
     sine_gap = jnp.concatenate(
-        [
-            2.0 * jnp.cos(theta1 - 0.5 * offset) * jnp.sin(0.5 * offset),
-            jnp.sin(theta1) - jnp.sin(theta[QUADRATURE_NODES:]),
-        ]
+        [2.0 * cos_mid * sin_half, fastmath.sin(theta1) - sin_theta[QUADRATURE_NODES:]]
     )  # sin θ₁ − sin θ
     driving = slip >= 0
     # v_x/(rω): 1 − s when driving, 1/(1 + s) when skidding (both branches finite on the validated slip range).
@@ -372,7 +375,6 @@ def contact_forces(soil_params: SoilParams, wheel_params: WheelParams, entry_ang
     lateral_displacement = radius * travelled * jnp.tan(slip_angle) * speed_ratio
     lateral_shear = strength * _odd_janosi(lateral_displacement, lateral_modulus)
 
-    cos_theta, sin_theta = jnp.cos(theta), jnp.sin(theta)
     area = radius * width
     return ContactForces(
         vertical_force=area * jnp.sum(weight * (normal * cos_theta + shear * sin_theta)),

@@ -1,0 +1,124 @@
+"""Elementary functions that XLA:CPU vectorises: sin/cos by Cody–Waite reduction and Cephes polynomials, and x^y
+for x > 0 as exp(y log x).
+
+Why: XLA:CPU (jaxlib 0.10.2) vectorises exp, log, tanh and expm1 along the batch but not sin, cos or pow. Measured on
+this project's 2-core Xeon, float32 arrays of 73,728 elements (the rover's (B, 3, 2, 48) quadrature nodes at B = 256),
+cycles per element: sin 5.8, cos 7.3, pow 10.9, against exp 0.9, log 1.4 and NumPy's own sin 1.2 and pow 2.9. The
+Wong–Reece stress integrals of :mod:`jaxtrack.terramechanics` evaluate about six sines or cosines and one power per
+node, so those scalar calls were most of the rover step; written as below they are a few dozen multiply-adds that
+XLA fuses into the surrounding kernel.
+
+Accuracy (``tests/test_fastmath.py``, against NumPy in float64 and float32):
+
+- :func:`sincos` reduces x by k = round(2x/π) with π/2 split in three parts (Cody–Waite; Cephes ``sinf.c``/``sin.c``
+  constants, doubled: the first part has 8 significant bits in float32 and 23 in float64, so k·C₁ is exact for
+  |k| < 2¹⁶ and 2³⁰), then evaluates Cephes' minimax polynomials on [−π/4, π/4] (S. L. Moshier, *Cephes Math
+  Library*, 1989-2000: ``sinf``/``cosf`` degree 7/8 in float32, ``sin``/``cos`` degree 13/14 in float64). Within
+  2 ulps of the correctly rounded value for |x| ≤ :data:`SINCOS_DOMAIN` (asserted; in float64 within 1e-30
+  absolute at the zeros kπ/2, where the three-part π/2 bounds it), which holds every angle of a wheel's contact
+  patch (|θ| ≤ π/2 and half-differences of such angles) with a wide margin; out to |x| = 1000 the float32 error
+  stays below 1e-7 absolute. Not meant for unbounded angles such as a vehicle's heading: those keep
+  ``jnp.sin``/``jnp.cos``.
+- :func:`positive_power` is exp(y log x): its relative error is about (1 + |y log x|) ulps (a few ulps for the
+  normal stress (cos(θ₁ − δ) − cos θ₁)^n with n ≈ 1 and a gap above 1e-4).
+
+Both are differentiable: :func:`sincos` by a custom JVP (d sin = cos dx, d cos = −sin dx, reusing the pair), the
+power through exp and log.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SINCOS_DOMAIN = 4.0  # |x| [rad] of the 2-ulp bound (tested); to |x| = 1000 the absolute error stays below 1e-7 in float32
+
+# π/2 = C1 + C2 + C3 (Cephes' π/4 splits DP1, DP2, DP3, doubled: doubling is exact).
+_HALF_PI_PARTS = {
+    np.dtype(np.float32): (2.0 * 0.78515625, 2.0 * 2.4187564849853515625e-4, 2.0 * 3.77489497744594108e-8),
+    np.dtype(np.float64): (
+        2.0 * 7.85398125648498535156e-1,
+        2.0 * 3.77489470793079817668e-8,
+        2.0 * 2.69515142907905952645e-15,
+    ),
+}
+# Polynomials in z = r² on |r| ≤ π/4, highest power first: sin r = r + r z P(z), cos r = 1 − z/2 + z² Q(z).
+_SIN_COEFFICIENTS = {
+    np.dtype(np.float32): (-1.9515295891e-4, 8.3321608736e-3, -1.6666654611e-1),
+    np.dtype(np.float64): (
+        1.58962301576546568060e-10,
+        -2.50507477628578072866e-8,
+        2.75573136213857245213e-6,
+        -1.98412698295895385996e-4,
+        8.33333333332211858878e-3,
+        -1.66666666666666307295e-1,
+    ),
+}
+_COS_COEFFICIENTS = {
+    np.dtype(np.float32): (2.443315711809948e-5, -1.388731625493765e-3, 4.166664568298827e-2),
+    np.dtype(np.float64): (
+        -1.13585365213876817300e-11,
+        2.08757008419747316778e-9,
+        -2.75573141792967388112e-7,
+        2.48015872888517045348e-5,
+        -1.38888888888730564116e-3,
+        4.16666666666665929218e-2,
+    ),
+}
+
+
+def _horner(coefficients, z):
+    result = jnp.full_like(z, coefficients[0])
+    for c in coefficients[1:]:
+        result = result * z + c
+    return result
+
+
+def _sincos_values(x):
+    dtype = np.dtype(x.dtype)
+    if dtype not in _HALF_PI_PARTS:
+        return jnp.sin(x), jnp.cos(x)  # float16/bfloat16: no tuned constants, XLA's own
+    c1, c2, c3 = _HALF_PI_PARTS[dtype]
+    k = jnp.round(x * (2.0 / np.pi))
+    r = ((x - k * c1) - k * c2) - k * c3
+    z = r * r
+    sin_r = r + r * z * _horner(_SIN_COEFFICIENTS[dtype], z)
+    cos_r = 1.0 - 0.5 * z + z * z * _horner(_COS_COEFFICIENTS[dtype], z)
+    quadrant = k.astype(jnp.int32) & 3
+    swap = (quadrant & 1) == 1  # odd quadrants exchange sine and cosine
+    sin_x = jnp.where(swap, cos_r, sin_r)
+    cos_x = jnp.where(swap, sin_r, cos_r)
+    sin_x = jnp.where((quadrant & 2) == 2, -sin_x, sin_x)  # quadrants 2, 3: sin changes sign
+    cos_x = jnp.where((quadrant == 1) | (quadrant == 2), -cos_x, cos_x)  # quadrants 1, 2: cos changes sign
+    return sin_x, cos_x
+
+
+@jax.custom_jvp
+def sincos(x):
+    """(sin x, cos x) of a float array, vectorisable on XLA:CPU; accurate for |x| ≤ :data:`SINCOS_DOMAIN`
+    (module docstring). Non-finite x gives NaN."""
+    return _sincos_values(jnp.asarray(x))
+
+
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    sin_x, cos_x = sincos(x)
+    return (sin_x, cos_x), (cos_x * dx, -sin_x * dx)
+
+
+def sin(x):
+    """sin x [-] of an angle [rad] (see :func:`sincos`)."""
+    return sincos(x)[0]
+
+
+def cos(x):
+    """cos x [-] of an angle [rad] (see :func:`sincos`)."""
+    return sincos(x)[1]
+
+
+def positive_power(base, exponent):
+    """base^exponent for base > 0 as exp(exponent · log base); base ≤ 0 gives NaN or 0 as exp(y log x) does, so
+    callers keep the base positive (module docstring)."""
+    return jnp.exp(exponent * jnp.log(base))

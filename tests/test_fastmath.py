@@ -1,0 +1,100 @@
+"""jaxtrack.fastmath against NumPy's libm: sin/cos within 2 ulps on |x| <= 4 rad (float32 against the float64 value,
+float64 against NumPy's float64), derivatives, the power, and the wheel-soil kernel free of scalar trig calls."""
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxtrack import fastmath, terramechanics
+
+
+def _ulps(got, reference, dtype):
+    """|got − reference| in units in the last place of the reference rounded to ``dtype``."""
+    spacing = np.spacing(np.abs(reference).astype(dtype)).astype(np.float64)
+    return np.abs(np.asarray(got, np.float64) - reference) / spacing
+
+
+def _angles(limit, count, dtype):
+    grid = np.linspace(-limit, limit, count)
+    tiny = np.geomspace(1e-30, 1e-2, 200)
+    return np.concatenate([grid, tiny, -tiny, [0.0, np.pi / 4, np.pi / 2, np.pi, -np.pi / 2]]).astype(dtype)
+
+
+def test_sincos_float32_within_two_ulps_on_the_domain():
+    x = _angles(fastmath.SINCOS_DOMAIN, 2_000_001, np.float32)
+    sin_x, cos_x = jax.jit(fastmath.sincos)(jnp.asarray(x))
+    wide = x.astype(np.float64)
+    assert _ulps(sin_x, np.sin(wide), np.float32).max() <= 2.0
+    assert _ulps(cos_x, np.cos(wide), np.float32).max() <= 2.0
+
+
+def test_sincos_float32_absolute_error_far_outside_the_domain():
+    # Beyond |x| = 4 the result stays within 1e-7 absolutely (relative accuracy degrades near the zeros).
+    x = np.linspace(-1000.0, 1000.0, 2_000_001).astype(np.float32)
+    sin_x, cos_x = jax.jit(fastmath.sincos)(jnp.asarray(x))
+    wide = x.astype(np.float64)
+    assert np.abs(np.asarray(sin_x, np.float64) - np.sin(wide)).max() < 1e-7
+    assert np.abs(np.asarray(cos_x, np.float64) - np.cos(wide)).max() < 1e-7
+
+
+def test_sincos_float64_within_two_ulps_of_numpy():
+    x = _angles(fastmath.SINCOS_DOMAIN, 400_001, np.float64)
+    sin_x, cos_x = jax.jit(fastmath.sincos)(jnp.asarray(x))
+    # NumPy's float64 sin/cos are within one ulp themselves: 2 ulps bounds the two errors together. At the zeros
+    # (x next to kπ for sin, (k + 1/2)π for cos) the result is ~1e-16 and the three-part π/2 (good to ~1e-31)
+    # bounds the error instead: 1e-30 absolute.
+    for got, reference in ((sin_x, np.sin(x)), (cos_x, np.cos(x))):
+        error = np.abs(np.asarray(got) - reference)
+        assert np.all(error <= 2.0 * np.spacing(np.abs(reference)) + 1e-30)
+
+
+def test_sincos_derivatives_and_non_finite_input():
+    x = jnp.linspace(-3.0, 3.0, 61)
+    d_sin = jax.vmap(jax.grad(fastmath.sin))(x)
+    d_cos = jax.vmap(jax.grad(fastmath.cos))(x)
+    np.testing.assert_allclose(d_sin, np.cos(np.asarray(x)), rtol=0, atol=4e-16)
+    np.testing.assert_allclose(d_cos, -np.sin(np.asarray(x)), rtol=0, atol=4e-16)
+    # Central differences of a composite through both outputs (float64, step 1e-6: truncation ~1e-12).
+    def f(t):
+        s, c = fastmath.sincos(2.0 * t)
+        return s * c + s * s
+    h = 1e-6
+    for t in (-1.3, 0.2, 0.7):
+        fd = (f(t + h) - f(t - h)) / (2 * h)
+        np.testing.assert_allclose(jax.grad(f)(t), fd, rtol=1e-8)
+    assert np.all(np.isnan(np.asarray(fastmath.sincos(jnp.array([np.nan, np.inf, -np.inf])))))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_positive_power_relative_error(dtype):
+    rng = np.random.default_rng(0)
+    base = np.geomspace(1e-6, 1.0, 100_000).astype(dtype)
+    exponent = rng.uniform(0.3, 1.6, base.size).astype(dtype)
+    got = np.asarray(jax.jit(fastmath.positive_power)(jnp.asarray(base), jnp.asarray(exponent)), np.float64)
+    reference = np.power(base.astype(np.float64), exponent.astype(np.float64))
+    eps = np.finfo(dtype).eps
+    # exp(y log x): the rounding of y log x (|y log x| ulps of the exponent) plus a few of exp and log.
+    bound = (4.0 + np.abs(exponent * np.log(base.astype(np.float64)))) * eps
+    assert np.all(np.abs(got - reference) / reference <= bound)
+
+
+def test_wheel_soil_node_kernels_call_no_scalar_trig():
+    """The Wong–Reece stress integrals lower with no sin/cos/pow over the quadrature nodes (XLA:CPU would turn
+    each into a scalar call per node; the module docstring of jaxtrack.fastmath has the measurements)."""
+    soil = terramechanics.soil("hit_lss1", jnp.float32)
+    wheel = terramechanics.WheelParams(jnp.float32(0.1), jnp.float32(0.06))
+
+    def forces(theta, slip):  # the entry-angle solve and the forces, with the derivatives the rover step takes
+        return jax.jvp(lambda t: terramechanics.contact_forces(soil, wheel, t, slip), (theta,), (jnp.ones_like(theta),))
+
+    batch = jnp.full((64,), 0.3, jnp.float32)
+    text = jax.jit(jax.vmap(forces)).lower(batch, jnp.full((64,), 0.2, jnp.float32)).compile().as_text()
+    nodes = (terramechanics.QUADRATURE_NODES, 2 * terramechanics.QUADRATURE_NODES)
+    instructions = re.findall(r"= (\w+)\[([\d,]*)\]\S* ([\w\-]+)\(", text)
+    assert any(op == "multiply" for _, _, op in instructions)  # the compiled text was parsed
+    for _, shape, op in instructions:
+        trailing = shape.split(",")[-1]
+        assert not (trailing.isdigit() and int(trailing) in nodes and op in ("sine", "cosine", "power")), (op, shape)
