@@ -33,10 +33,11 @@ Profile of 2026-12-16 evening (one device, batch 2048, ``XLA_FLAGS=--xla_cpu_ena
 93 % of the wall time on one device. Found and changed: the body update's fused (B, 3) velocity arithmetic, which
 XLA:CPU vectorised along the 3-long axis, took 78 µs per sub-step (~1/8 of it); :func:`jaxtrack.plants.tracked.step`
 now computes the velocity components and the crawler forces as separate scalars (forward +12-14 % in back-to-back
-pairs). Left as they are: the threefry PRNG is lowered on CPU as a rolled 5-trip loop (``jax._src.random``), five
-such loops per control step (tick key, sensor split, three noise draws) with 13 copies per trip, ~60 % of the step's
-~540 copy thunks; registering JAX's unrolled lowering for CPU gave the same bits and +1-6 % (three pairs), not
-worth overriding a private JAX lowering. Tried and dropped: Newton trips of 2 iterations (finer exit, slower: more
+pairs). The threefry PRNG is lowered on CPU as a rolled 5-trip loop (``jax._src.random``) with 13 copies per trip;
+there were five such loops per control step (tick key, sensor split, three noise draws), ~60 % of the step's ~540
+copy thunks. Registering JAX's unrolled lowering for CPU gave the same bits and +1-6 % (three pairs), not worth
+overriding a private JAX lowering; since 2026-12-17 the sensors draw their five samples in one call (two loops per
+step: the tick key and that draw; circle +3-5 %). Tried and dropped: Newton trips of 2 iterations (finer exit, slower: more
 loop overhead); carrying (speed, low, high, done) stacked in one array (3-4x slower: XLA then recomputes the residual
 for every stacked output); fast-math divides (``--xla_cpu_fast_math_honor_division=false``), within the VM's noise.
 
@@ -49,6 +50,12 @@ whatever the implementation.
 
 The rover rows are sharded over the host devices too: the rover program deadlocked there at batch 1024 while its
 9x9 solves went through LAPACK's batched LU, which blocks XLA's intra-op pool threads (:mod:`jaxtrack.small_linalg`).
+Rover profile of 2026-12-17 (one device, batch 256, per-thunk trace): the largest kernels were the Wong–Reece node
+kernels over (B, 3 wheels, 2 directions, 48 nodes), and in them XLA:CPU's sin, cos and pow, which it does not
+vectorise (5.8, 7.3 and 10.9 cycles per element against 0.9 for exp); a per-wheel cos broadcast into a node kernel
+was even evaluated once per node. :mod:`jaxtrack.fastmath` (Cody–Waite sin/cos with Cephes polynomials, pow as
+exp(y log x)) replaced them in :func:`jaxtrack.terramechanics.contact_forces` and ``exit_angle``: the rover loop ran
+1,943-2,194 forward steps/s against 1,219-1,311 (three runs each, same machine, same hour).
 
 The crawler loop is the engine's :class:`jaxtrack.engine.ClosedLoop` of the tracked vehicle
 (:class:`jaxtrack.plants.tracked.TrackedVehicle` on loose sand, so that the crawlers slip), its sensors
