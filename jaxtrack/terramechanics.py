@@ -517,13 +517,13 @@ def _safe_power(slip, exponent):
     """s^b for s ≥ 0, 0 at s ≤ 0, finite gradients in both arguments."""
     positive = slip > 0
     safe = jnp.where(positive, slip, 1.0)
-    return jnp.where(positive, jnp.exp(exponent * jnp.log(safe)), 0.0)
+    return jnp.where(positive, fastmath.positive_power(safe, exponent), 0.0)
 
 
 def _torque_ratio(form, a, b, c, slip):
     power = _safe_power(slip, b)
     if form == "printed":
-        return jnp.exp(jnp.log(a) * power) + c
+        return fastmath.positive_power(a, power) + c
     return a * power + c
 
 

@@ -87,7 +87,7 @@ def test_wheel_soil_node_kernels_call_no_scalar_trig():
     soil = terramechanics.soil("hit_lss1", jnp.float32)
     wheel = terramechanics.WheelParams(jnp.float32(0.1), jnp.float32(0.06))
 
-    def forces(theta, slip):  # the entry-angle solve and the forces, with the derivatives the rover step takes
+    def forces(theta, slip):  # the stress integrals and their forward-mode derivative (the entry-angle Newton's)
         return jax.jvp(lambda t: terramechanics.contact_forces(soil, wheel, t, slip), (theta,), (jnp.ones_like(theta),))
 
     batch = jnp.full((64,), 0.3, jnp.float32)
