@@ -26,7 +26,9 @@ _expose_host_devices()
 from jaxtrack import engine, sensors, surrogates, terramechanics, terrain, trajectories  # noqa: E402
 from jaxtrack.controllers import adrc, crawler_velocity, distribution, pdw, position  # noqa: E402
 from jaxtrack.observers import first_order, heading, tvnn  # noqa: E402
-from jaxtrack.engine import ClosedLoop, LoopParams, LoopState, Record, batch_rollout, rollout, shard_batch  # noqa: E402
+from jaxtrack.engine import (  # noqa: E402
+    ClosedLoop, LoopParams, LoopState, Record, batch_rollout, rollout, shard_batch, sharded_batch_rollout,
+)
 from jaxtrack.errors import ConfigError, JaxtrackError, ParameterError  # noqa: E402
 from jaxtrack.plants import rover, tracked  # noqa: E402
 from jaxtrack.plants.tracked import TrackedParams, TrackedState, TrackedVehicle, state_derivative  # noqa: E402
@@ -60,6 +62,7 @@ __all__ = [
     "rover",
     "sensors",
     "shard_batch",
+    "sharded_batch_rollout",
     "state_derivative",
     "surrogates",
     "terrain",

@@ -285,34 +285,41 @@ def reference_end_point(controller_params, num_steps: int, control_period: float
     return np.asarray([x, y])
 
 
-def forward_function(loop, params, plant_state, num_steps: int):
-    """``f(friction (B,), keys (B, 2)) -> final LoopState`` of a batch of rollouts (to be jitted)."""
+def batch_rollout_function(sharded: bool):
+    """The engine's batched rollout the bench times: :func:`jaxtrack.engine.sharded_batch_rollout` (each device runs
+    its slice of the batch as a program of its own) when ``sharded``, else :func:`jaxtrack.engine.batch_rollout`."""
     from jaxtrack import engine
 
+    return engine.sharded_batch_rollout if sharded else engine.batch_rollout
+
+
+def forward_function(loop, params, plant_state, num_steps: int, sharded: bool = False):
+    """``f(friction (B,), keys (B, 2)) -> final LoopState`` of a batch of rollouts (to be jitted); ``sharded``: split
+    over the local devices (:func:`batch_rollout_function`)."""
     axes = params_axes()
+    batch_rollout = batch_rollout_function(sharded)
 
     def forward(friction, keys):
         batch_params = params._replace(plant=params.plant._replace(friction=friction))
-        final, _ = engine.batch_rollout(loop, batch_params, plant_state, keys, num_steps, params_axes=axes, state_axes=None)
+        final, _ = batch_rollout(loop, batch_params, plant_state, keys, num_steps, params_axes=axes, state_axes=None)
         return final
 
     return forward
 
 
-def loss_function(loop, params, plant_state, num_steps: int, target):
+def loss_function(loop, params, plant_state, num_steps: int, target, sharded: bool = False):
     """``loss(gains (2,) = (K_p, K_i), friction (B,), keys) -> mean_b |p_b(T_end) − target|²`` [m²]."""
     import jax.numpy as jnp
 
-    from jaxtrack import engine
-
     axes = params_axes()
+    batch_rollout = batch_rollout_function(sharded)
     dtype = params.plant.mass.dtype
     target = jnp.asarray(target, dtype)
 
     def loss(gains, friction, keys):
         controller = params.controller._replace(kp=gains[0], ki=gains[1])
         batch_params = params._replace(plant=params.plant._replace(friction=friction), controller=controller)
-        final, _ = engine.batch_rollout(loop, batch_params, plant_state, keys, num_steps, params_axes=axes, state_axes=None)
+        final, _ = batch_rollout(loop, batch_params, plant_state, keys, num_steps, params_axes=axes, state_axes=None)
         error = final.plant.pose[:, :2] - target
         return jnp.mean(jnp.sum(error * error, axis=-1))
 
@@ -418,10 +425,10 @@ def measure_jax(loop, params, plant_state, batch: int, steps: int, dtype, mode: 
 
     friction, keys, devices = _inputs(batch, dtype)
     if mode == "forward":
-        fn = jax.jit(forward_function(loop, params, plant_state, steps))
+        fn = jax.jit(forward_function(loop, params, plant_state, steps, sharded=devices > 1))
         args = (friction, keys)
     else:
-        fn = jax.jit(jax.value_and_grad(loss_function(loop, params, plant_state, steps, target)))
+        fn = jax.jit(jax.value_and_grad(loss_function(loop, params, plant_state, steps, target, sharded=devices > 1)))
         gains = jnp.stack([params.controller.kp, params.controller.ki]).astype(dtype)
         args = (gains, friction, keys)
     row, out = _compiled_row(fn, args, batch, steps, devices)
@@ -516,15 +523,15 @@ def _with_circle_gains(controller_params, gains):
     return controller_params._replace(position_p=position_p, force_p=gains[2], force_i=gains[3])
 
 
-def circle_forward_function(built, num_steps: int):
-    """``f(friction (B,), keys (B, 2)) -> final LoopState`` of the full circle loop (to be jitted)."""
-    from jaxtrack import engine
-
+def circle_forward_function(built, num_steps: int, sharded: bool = False):
+    """``f(friction (B,), keys (B, 2)) -> final LoopState`` of the full circle loop (to be jitted); ``sharded``: split
+    over the local devices (:func:`batch_rollout_function`)."""
     axes = circle_params_axes(built)
+    batch_rollout = batch_rollout_function(sharded)
 
     def forward(friction, keys):
         params = built.params._replace(plant=built.params.plant._replace(friction=friction))
-        final, _ = engine.batch_rollout(
+        final, _ = batch_rollout(
             built.loop, params, built.initial_state, keys, num_steps, params_axes=axes, state_axes=None
         )
         return final
@@ -532,7 +539,7 @@ def circle_forward_function(built, num_steps: int):
     return forward
 
 
-def circle_loss_function(built, num_steps: int):
+def circle_loss_function(built, num_steps: int, sharded: bool = False):
     """``loss(gains (4,), friction, keys) -> mean_b mean_k |p_b(t_k) − p_cmd(t_k)|`` [m], the tuning objective's
     tracking term (:mod:`jaxtrack.tuning`), through the engine's checkpointed scan, with the tuner's default
     gradient treatment of the encoder floor (straight-through: forward values bitwise those of the plain loop; the
@@ -541,10 +548,11 @@ def circle_loss_function(built, num_steps: int):
     friction range the exact ones overflow on some 20 s rollouts, ``training/tune.py``)."""
     import jax.numpy as jnp
 
-    from jaxtrack import engine, tuning
+    from jaxtrack import tuning
     from jaxtrack.surrogates import Gradients, Treatments
 
     axes = circle_params_axes(built)
+    batch_rollout = batch_rollout_function(sharded)
     loop = tuning.POSITION.with_gradient_treatment(built.loop, "straight_through",
                                                    Treatments(Gradients("surrogate", 0.05)))
 
@@ -553,9 +561,7 @@ def circle_loss_function(built, num_steps: int):
             plant=built.params.plant._replace(friction=friction),
             controller=_with_circle_gains(built.params.controller, gains),
         )
-        _, record = engine.batch_rollout(
-            loop, params, built.initial_state, keys, num_steps, params_axes=axes, state_axes=None
-        )
+        _, record = batch_rollout(loop, params, built.initial_state, keys, num_steps, params_axes=axes, state_axes=None)
         error = record.plant.pose[..., :2] - record.info.command[..., :2]
         return jnp.mean(jnp.sqrt(jnp.sum(error * error, axis=-1) + 1e-12))
 
@@ -571,12 +577,13 @@ def _float_leaves(tree):
     return leaves, treedef, index
 
 
-def rover_forward_function(built, num_steps: int):
-    """``f(keys (B, 2)) -> final LoopState`` of the rover loop, all parameters shared (to be jitted)."""
-    from jaxtrack import engine
+def rover_forward_function(built, num_steps: int, sharded: bool = False):
+    """``f(keys (B, 2)) -> final LoopState`` of the rover loop, all parameters shared (to be jitted); ``sharded``:
+    split over the local devices (:func:`batch_rollout_function`)."""
+    batch_rollout = batch_rollout_function(sharded)
 
     def forward(keys):
-        final, _ = engine.batch_rollout(
+        final, _ = batch_rollout(
             built.loop, built.params, built.initial_state, keys, num_steps, params_axes=None, state_axes=None
         )
         return final
@@ -584,25 +591,23 @@ def rover_forward_function(built, num_steps: int):
     return forward
 
 
-def rover_loss_function(built, num_steps: int):
+def rover_loss_function(built, num_steps: int, sharded: bool = False):
     """``loss(gains, keys)``: mean over the batch of the sum of squares of the final plant state's floating leaves,
     differentiated with respect to every floating leaf of the controller parameters (``gains``, a list): a
     generic objective that follows whatever the rover plant and its controller become."""
     import jax
     import jax.numpy as jnp
 
-    from jaxtrack import engine
-
     leaves, treedef, index = _float_leaves(built.params.controller)
+    batch_rollout = batch_rollout_function(sharded)
 
     def loss(gains, keys):
         merged = list(leaves)
         for i, gain in zip(index, gains):
             merged[i] = gain
         params = built.params._replace(controller=jax.tree.unflatten(treedef, merged))
-        final, _ = engine.batch_rollout(
-            built.loop, params, built.initial_state, keys, num_steps, params_axes=None, state_axes=None
-        )
+        final, _ = batch_rollout(built.loop, params, built.initial_state, keys, num_steps, params_axes=None,
+                                 state_axes=None)
         squares = [jnp.sum(jnp.reshape(x * x, (x.shape[0], -1)), axis=-1) for x in jax.tree.leaves(final.plant)
                    if jnp.issubdtype(x.dtype, jnp.floating)]
         return jnp.mean(sum(squares))
@@ -701,7 +706,7 @@ def run_circle(settings: Settings, log=None) -> tuple[list[dict], dict, dict]:
             friction = engine.shard_batch(friction)
         log(f"circle: jax forward, batch {batch}, {settings.steps} steps")
         forward, out = measure_function(
-            circle_forward_function(built, settings.steps), (friction, keys), batch, settings.steps, devices,
+            circle_forward_function(built, settings.steps, devices > 1), (friction, keys), batch, settings.steps, devices,
             "forward", "circle",
         )
         forward["mean_final_x"] = float(jnp.mean(out.plant.pose[:, 0]))
@@ -711,7 +716,7 @@ def run_circle(settings: Settings, log=None) -> tuple[list[dict], dict, dict]:
             log(f"circle: jax grad, batch {batch}")
             gains = circle_gains(built.params.controller).astype(dtype)
             grad, out = measure_function(
-                jax_value_and_grad(circle_loss_function(built, settings.steps)), (gains, friction, keys), batch,
+                jax_value_and_grad(circle_loss_function(built, settings.steps, devices > 1)), (gains, friction, keys), batch,
                 settings.steps, devices, "grad", "circle",
             )
             _finish_grad_row(grad, out)
@@ -739,10 +744,10 @@ def run_circle(settings: Settings, log=None) -> tuple[list[dict], dict, dict]:
             from jaxtrack import engine
 
             friction = engine.shard_batch(friction)
-        forward, _ = measure_function(circle_forward_function(built, steps), (friction, keys), batch, steps,
+        forward, _ = measure_function(circle_forward_function(built, steps, devices > 1), (friction, keys), batch, steps,
                                       devices, "forward", "circle")
         gains = circle_gains(built.params.controller).astype(dtype)
-        grad, out = measure_function(jax_value_and_grad(circle_loss_function(built, steps)), (gains, friction, keys),
+        grad, out = measure_function(jax_value_and_grad(circle_loss_function(built, steps, devices > 1)), (gains, friction, keys),
                                      batch, steps, devices, "grad", "circle")
         _finish_grad_row(grad, out)
         retime_interleaved([forward, grad], 1)
@@ -785,14 +790,14 @@ def run_rover(settings: Settings, log=None) -> list[dict]:
     for batch in settings.batches:
         keys, devices = _keys(batch)
         log(f"rover: jax forward, batch {batch}, {settings.steps} steps")
-        forward, out = measure_function(rover_forward_function(built, settings.steps), (keys,), batch, settings.steps,
+        forward, out = measure_function(rover_forward_function(built, settings.steps, devices > 1), (keys,), batch, settings.steps,
                                         devices, "forward", "rover")
         forward["mean_final_x"] = float(jnp.mean(out.plant.pose[:, 0]))
         rows.append(forward)
         group = [forward]
         if settings.grad:
             log(f"rover: jax grad, batch {batch}")
-            loss, gains = rover_loss_function(built, settings.steps)
+            loss, gains = rover_loss_function(built, settings.steps, devices > 1)
             grad, out = measure_function(jax_value_and_grad(loss), ([jnp.asarray(g) for g in gains], keys), batch,
                                          settings.steps, devices, "grad", "rover")
             _finish_grad_row(grad, out)

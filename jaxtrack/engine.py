@@ -190,6 +190,69 @@ batch_rollout_jit = jax.jit(
 )
 
 
+def sharded_batch_rollout(
+    loop: ClosedLoop,
+    params: LoopParams,
+    plant_state,
+    keys,
+    num_steps: int,
+    *,
+    params_axes: Any = 0,
+    state_axes: Any = 0,
+    remat: bool = True,
+    mesh: Mesh | None = None,
+):
+    """:func:`batch_rollout` with the batch split over the ``"batch"`` axis of ``mesh`` (default
+    :func:`batch_mesh`, all local devices) by ``jax.shard_map``: each device runs the vmapped rollout on its own
+    slice of B / devices rollouts as a program of its own, with no communication. Jit it from outside; B must be a
+    multiple of the device count (else a :class:`~jaxtrack.errors.ParameterError`). Leaves batched in
+    ``params_axes`` / ``state_axes`` (axis 0; other axes are refused) and ``keys`` are split, shared ones
+    replicated. Returns what :func:`batch_rollout` returns, batch-major.
+
+    Each device's results are bitwise those of :func:`batch_rollout` jitted alone on its slice with the same
+    arguments (tested); against one program over the whole batch they agree to float rounding (XLA compiles other
+    shapes differently). Gradients through it are those of :func:`batch_rollout`: a replicated input's cotangent
+    is summed over the devices (tested against the unsharded gradient in float64).
+
+    Why not :func:`shard_batch` and a plain ``jit``: XLA's SPMD partitioner then compiles one program over all
+    devices, and a ``while`` loop whose condition reduces over the batch (the crawler Newton solve runs while any
+    element of the batch still moves, :func:`jaxtrack.plants.tracked._newton`) gets an all-reduce in its
+    condition: the devices meet at every loop trip, several times per plant sub-step, and each runs as many trips
+    as the slowest element on any device. Measured on the project's 2-core VM (two host devices, float32, batch
+    4096, 100 control steps, best of 7, 2026-12-17): the bench's crawler loop ran 1.09–1.21 M control steps/s with
+    ``shard_batch`` + ``jit`` and 1.65–1.88 M with this function; the full circle loop 0.78–0.79 M and 1.14–1.27 M.
+    Two processes on one core each ran 1.01 M each, 2.02 M together: with this function the two host devices
+    scale close to two separate processes.
+
+    ``check_vma=False``: the components create constant loop carries (counters, flags) that shard_map's
+    replication check would require to be cast per device, and nothing inside communicates.
+    """
+    mesh = mesh or batch_mesh()
+    count = mesh.devices.size
+    batch = jnp.shape(jax.tree.leaves(keys)[0])[0]
+    if batch % count:
+        raise ParameterError(f"batch of {batch} rollouts cannot be split over {count} devices")
+
+    def specs(axes, tree):
+        def spec(axis, subtree):
+            if axis not in (0, None):
+                raise ParameterError(f"sharded_batch_rollout batches along axis 0 only, got in_axes {axis}")
+            return jax.tree.map(lambda _: PartitionSpec("batch") if axis == 0 else PartitionSpec(), subtree)
+
+        return jax.tree.map(spec, axes, tree, is_leaf=lambda x: x is None)
+
+    params_specs, state_specs = specs(params_axes, params), specs(state_axes, plant_state)
+
+    def local(local_params, local_state, local_keys):
+        return batch_rollout(loop, local_params, local_state, local_keys, num_steps, params_axes=params_axes,
+                             state_axes=state_axes, remat=remat)
+
+    return jax.shard_map(
+        local, mesh=mesh, in_specs=(params_specs, state_specs, PartitionSpec("batch")), out_specs=PartitionSpec("batch"),
+        check_vma=False,
+    )(params, plant_state, keys)
+
+
 def batch_mesh() -> Mesh:
     """A 1-D mesh named ``"batch"`` over all local devices (CPU cores exposed as host devices, or GPUs)."""
     return Mesh(np.asarray(jax.local_devices()), ("batch",))
@@ -198,8 +261,11 @@ def batch_mesh() -> Mesh:
 def shard_batch(tree, mesh: Mesh | None = None):
     """Place every leaf of ``tree`` with its leading (batch) axis split over the mesh's ``"batch"`` axis.
 
-    The batch size must be a multiple of the device count; under ``jit`` the vmapped rollout then runs
-    data-parallel with no communication. Leaves without a leading batch axis must not be passed.
+    The batch size must be a multiple of the device count. Under ``jit`` XLA's SPMD partitioner then splits the
+    vmapped rollout over the devices, but puts an all-reduce into every ``while`` condition that reduces over the
+    batch (the crawler Newton solve's), so the devices meet at every loop trip: for rollouts use
+    :func:`sharded_batch_rollout` (1.5x the control steps per second on two host devices), which takes inputs
+    placed by this function or not. Leaves without a leading batch axis must not be passed.
     """
     mesh = mesh or batch_mesh()
     sharding = NamedSharding(mesh, PartitionSpec("batch"))

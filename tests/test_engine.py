@@ -458,3 +458,93 @@ def test_closed_loop_rejects_bad_substeps_and_period():
         engine.ClosedLoop(
             tracked.TrackedVehicle(), sensors.TrackedSensors(), crawler_velocity.CrawlerVelocityController(), 0.0, 6
         )
+
+
+# --------------------------------------------------------------------------------------------------------------
+# sharded_batch_rollout: the batch split over the local devices with shard_map
+
+
+def _sharded_and_sliced(dtype, num_steps):
+    """(sharded result, per-device results concatenated) of the friction batch: the sharded rollout, and
+    batch_rollout jitted alone on each device's slice with the same arguments (parameters passed, not closed over:
+    XLA folds closed-over constants differently)."""
+    base, batched, axes = friction_batch(dtype)
+    keys = jax.random.split(jax.random.PRNGKey(3), len(FRICTIONS))
+    rest = tracked.rest_state(dtype=dtype)
+    count = jax.local_device_count()
+    assert len(FRICTIONS) % count == 0, "the friction batch must split over this machine's host devices"
+
+    def run(rollout):
+        return jax.jit(lambda p, k: rollout(make_loop(), p, rest, k, num_steps, params_axes=axes, state_axes=None))
+
+    sharded = run(engine.sharded_batch_rollout)(batched, keys)
+    size = len(FRICTIONS) // count
+    parts = []
+    for index, device in enumerate(jax.local_devices()):
+        piece = slice(index * size, (index + 1) * size)
+        local = batched._replace(plant=batched.plant._replace(friction=batched.plant.friction[piece]))
+        parts.append(run(engine.batch_rollout)(jax.device_put(local, device), jax.device_put(keys[piece], device)))
+    return sharded, jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *parts)
+
+
+def test_sharded_batch_rollout_is_each_devices_slice_run_alone_bitwise_float32():
+    # Float32, where any change of the compiled arithmetic shows in the last bits: each device runs exactly the
+    # program batch_rollout compiles for its slice.
+    sharded, sliced = _sharded_and_sliced(jnp.float32, 100)
+    leaves, expected = jax.tree.leaves(sharded), jax.tree.leaves(sliced)
+    assert len(leaves) == len(expected)
+    for got, want in zip(leaves, expected):
+        np.testing.assert_array_equal(np.asarray(got), want)
+    # Not trivially equal: the rollouts differ from each other.
+    assert not np.allclose(np.asarray(sharded[0].plant.pose[0]), np.asarray(sharded[0].plant.pose[-1]))
+
+
+def test_sharded_batch_rollout_gradient_equals_the_unsharded_one_float64():
+    # The shared gains are replicated over the devices; their cotangent must be the sum over every device's
+    # rollouts (a missing sum would give 1/devices of the gradient).
+    base, batched, axes = friction_batch(F64)
+    keys = jax.random.split(jax.random.PRNGKey(4), len(FRICTIONS))
+    rest = tracked.rest_state(dtype=F64)
+
+    def loss(rollout, gains):
+        params = batched._replace(controller=batched.controller._replace(kp=gains[0], ki=gains[1]))
+        final, _ = rollout(make_loop(), params, rest, keys, 60, params_axes=axes, state_axes=None)
+        return jnp.mean(jnp.sum(final.plant.pose[:, :2] ** 2, axis=-1))
+
+    gains = jnp.stack([base.controller.kp, base.controller.ki])
+    value, grad = jax.jit(jax.value_and_grad(lambda g: loss(engine.batch_rollout, g)))(gains)
+    value_sharded, grad_sharded = jax.jit(jax.value_and_grad(lambda g: loss(engine.sharded_batch_rollout, g)))(gains)
+    assert np.all(np.abs(np.asarray(grad)) > 0)
+    np.testing.assert_allclose(float(value_sharded), float(value), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(grad_sharded), np.asarray(grad), rtol=1e-10)  # measured: equal to 1e-15
+
+
+def test_sharded_batch_rollout_has_no_cross_device_communication():
+    # The reason it exists: shard_batch + jit makes XLA's SPMD partitioner put an all-reduce into the condition of
+    # the crawler Newton loop (it stops when the whole batch has converged), a meeting of the devices at every trip.
+    base, batched, axes = friction_batch(jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(0), len(FRICTIONS))
+    rest = tracked.rest_state(dtype=jnp.float32)
+
+    def compiled(rollout, *args):
+        fn = jax.jit(lambda p, k: rollout(make_loop(), p, rest, k, 2, params_axes=axes, state_axes=None)[0])
+        return fn.lower(*args).compile().as_text()
+
+    collectives = ("all-reduce(", "all-gather(", "collective-permute(", "all-to-all(", "reduce-scatter(")
+    text = compiled(engine.sharded_batch_rollout, batched, keys)
+    assert not [c for c in collectives if c in text]
+    if jax.local_device_count() > 1:
+        friction, sharded_keys = engine.shard_batch((batched.plant.friction, keys))
+        spmd_text = compiled(engine.batch_rollout, batched._replace(plant=batched.plant._replace(friction=friction)),
+                             sharded_keys)
+        assert "all-reduce(" in spmd_text
+
+
+def test_sharded_batch_rollout_rejects_a_batch_that_does_not_split():
+    base, batched, axes = friction_batch(F64)
+    count = jax.local_device_count()
+    assert count > 1, "needs two host devices (jaxtrack exposes one per CPU core; the project's machines have two)"
+    keys = jax.random.split(jax.random.PRNGKey(0), count + 1)
+    with pytest.raises(ParameterError, match=f"batch of {count + 1} rollouts cannot be split over {count} devices"):
+        engine.sharded_batch_rollout(make_loop(), base, tracked.rest_state(dtype=F64), keys, 2, params_axes=None,
+                                     state_axes=None)

@@ -5,7 +5,7 @@ import jaxtrack
 EXPECTED = {
     "ClosedLoop", "ConfigError", "JaxtrackError", "LoopParams", "LoopState", "ParameterError", "Record", "SURFACES",
     "TrackedParams", "TrackedState", "TrackedVehicle", "__version__", "batch_rollout", "crawler_velocity",
-    "distribution", "engine", "first_order", "heading", "position", "rollout", "sensors", "shard_batch",
+    "distribution", "engine", "first_order", "heading", "position", "rollout", "sensors", "shard_batch", "sharded_batch_rollout",
     "state_derivative", "terrain", "track_traction", "tracked", "trajectories", "tvnn", "adrc", "terramechanics", "rover", "pdw",
     "surrogates",
 }
