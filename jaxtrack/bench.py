@@ -48,6 +48,14 @@ iterations before the per-element stop). The 5 M steps/s target then needs at le
 second, 1.07x the 2-core AVX-512 peak of the project's VM (2.1x at XLA:CPU's default 256-bit vectors): out of reach
 whatever the implementation.
 
+Two host devices, one program each (2026-12-17 night). Until then the bench split the batch with
+:func:`jaxtrack.engine.shard_batch` and a plain ``jit``: XLA's SPMD partitioner compiled one program for both devices
+and put an all-reduce into the condition of the crawler Newton loop (it runs while any element of the batch moves),
+so the devices met at every loop trip and each ran the trips of the slowest element on either. The crawler loop at
+batch 4096 ran 1.19 M steps/s on two devices, against 1.02 M on one pinned core alone and 2.02 M for two separate
+processes of batch 2048, one per core. :func:`jaxtrack.engine.sharded_batch_rollout` (``shard_map``, no collective
+left in the HLO) gave 1.65–1.99 M on the crawler loop and 1.14–1.27 M on the circle loop (0.78–0.79 M before).
+
 The rover rows are sharded over the host devices too: the rover program deadlocked there at batch 1024 while its
 9x9 solves went through LAPACK's batched LU, which blocks XLA's intra-op pool threads (:mod:`jaxtrack.small_linalg`).
 Rover profile of 2026-12-17 (one device, batch 256, per-thunk trace): the largest kernels were the Wong–Reece node
@@ -65,9 +73,10 @@ per control step, all parameters at their defaults except the friction coefficie
 
 Measured, at each batch size B:
 
-* ``jax forward``: :func:`jaxtrack.engine.batch_rollout` (``vmap`` of the ``lax.scan`` rollout) under ``jit``, with
-  the batch sharded over all local devices by :func:`jaxtrack.engine.shard_batch` when B is a multiple of the device
-  count (jaxtrack exposes every CPU core as a host device; B = 1 runs on one device). The timed function returns the
+* ``jax forward``: :func:`jaxtrack.engine.batch_rollout` (``vmap`` of the ``lax.scan`` rollout) under ``jit``; when B
+  is a multiple of the device count (jaxtrack exposes every CPU core as a host device; B = 1 runs on one device),
+  :func:`jaxtrack.engine.sharded_batch_rollout`, which runs each device's slice as a program of its own
+  (``shard_map``), on inputs placed by :func:`jaxtrack.engine.shard_batch`. The timed function returns the
   final :class:`jaxtrack.engine.LoopState` of every rollout (plant, sensor and controller states, the averaged plant
   output); the per-tick :class:`jaxtrack.engine.Record` is not returned, so XLA removes it (``tests/test_bench.py``
   checks that the executable's memory does not grow with the number of steps).
@@ -132,7 +141,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--quick",
         action="store_true",
-        help=f"short run, under a minute: batches {','.join(map(str, QUICK_BATCHES))} and {QUICK_STEPS} steps "
+        help=f"short run (minutes: the rover loop's compiles and NumPy rows take most of it): batches {','.join(map(str, QUICK_BATCHES))} and {QUICK_STEPS} steps "
         "unless --batches/--steps are given",
     )
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH")

@@ -224,33 +224,53 @@ def sharded_batch_rollout(
     Two processes on one core each ran 1.01 M each, 2.02 M together: with this function the two host devices
     scale close to two separate processes.
 
-    ``check_vma=False``: the components create constant loop carries (counters, flags) that shard_map's
-    replication check would require to be cast per device, and nothing inside communicates.
+    ``check_vma=False`` (:func:`split_over_devices`): the components create constant loop carries (counters, flags)
+    that shard_map's replication check would require to be cast per device, and nothing inside communicates.
+    """
+    fn = functools.partial(batch_rollout, loop, num_steps=num_steps, params_axes=params_axes, state_axes=state_axes,
+                           remat=remat)
+    return split_over_devices(fn, (params_axes, state_axes, 0), mesh)(params, plant_state, keys)
+
+
+def split_over_devices(batched_fn, in_axes, mesh: Mesh | None = None):
+    """``batched_fn`` (a function of batched arguments, batch-major in and out, such as a ``vmap``) run with its
+    batch split over the ``"batch"`` axis of ``mesh`` (default :func:`batch_mesh`) by ``jax.shard_map``, each
+    device on its own slice with no communication (:func:`sharded_batch_rollout`, which is this applied to
+    :func:`batch_rollout`).
+
+    ``in_axes``: per positional argument an ``in_axes`` prefix tree of 0 (split along the leading axis) and None
+    (replicated); every output leaf must be batch-major. The returned function raises
+    :class:`~jaxtrack.errors.ParameterError` when the batch is not a multiple of the device count.
     """
     mesh = mesh or batch_mesh()
     count = mesh.devices.size
-    batch = jnp.shape(jax.tree.leaves(keys)[0])[0]
-    if batch % count:
-        raise ParameterError(f"batch of {batch} rollouts cannot be split over {count} devices")
 
     def specs(axes, tree):
         def spec(axis, subtree):
             if axis not in (0, None):
-                raise ParameterError(f"sharded_batch_rollout batches along axis 0 only, got in_axes {axis}")
+                raise ParameterError(f"split over devices along axis 0 only, got in_axes {axis}")
             return jax.tree.map(lambda _: PartitionSpec("batch") if axis == 0 else PartitionSpec(), subtree)
 
         return jax.tree.map(spec, axes, tree, is_leaf=lambda x: x is None)
 
-    params_specs, state_specs = specs(params_axes, params), specs(state_axes, plant_state)
+    def split(*args):
+        arg_specs = tuple(specs(axes, arg) for axes, arg in zip(in_axes, args))
+        batched = [leaf for arg, arg_spec in zip(args, arg_specs)
+                   for leaf, leaf_spec in zip(jax.tree.leaves(arg), jax.tree.leaves(arg_spec, is_leaf=_is_spec))
+                   if leaf_spec == PartitionSpec("batch")]
+        if not batched:
+            raise ParameterError("split over devices: no argument is batched (every in_axes is None)")
+        batch = jnp.shape(batched[0])[0]
+        if batch % count:
+            raise ParameterError(f"batch of {batch} rollouts cannot be split over {count} devices")
+        return jax.shard_map(batched_fn, mesh=mesh, in_specs=arg_specs, out_specs=PartitionSpec("batch"),
+                             check_vma=False)(*args)
 
-    def local(local_params, local_state, local_keys):
-        return batch_rollout(loop, local_params, local_state, local_keys, num_steps, params_axes=params_axes,
-                             state_axes=state_axes, remat=remat)
+    return split
 
-    return jax.shard_map(
-        local, mesh=mesh, in_specs=(params_specs, state_specs, PartitionSpec("batch")), out_specs=PartitionSpec("batch"),
-        check_vma=False,
-    )(params, plant_state, keys)
+
+def _is_spec(x) -> bool:
+    return isinstance(x, PartitionSpec)
 
 
 def batch_mesh() -> Mesh:
