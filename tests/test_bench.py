@@ -193,6 +193,35 @@ def test_run_writes_json(tmp_path, capsys, monkeypatch):
     np.testing.assert_allclose(rows[3]["mean_final_x"], rows[5]["mean_final_x"], rtol=1e-2)
 
 
+def test_cpu_vector_width_reaches_the_compiler_and_the_report(tmp_path, capsys, monkeypatch):
+    assert bench.compiler_options(0) is None
+    assert bench.compiler_options(512) == {"xla_cpu_prefer_vector_width": 512}
+    with pytest.raises(ConfigError, match="--cpu-vector-width: 300"):
+        bench.compiler_options(300)
+    from jaxtrack import cli
+
+    with pytest.raises(SystemExit) as exited:  # argparse's choice check: exit code 2, one line
+        cli.main(["bench", "--cpu-vector-width", "300"])
+    assert exited.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--cpu-vector-width" in err
+    # The options are handed to XLA's compile (an unknown option name would be refused there), and the run says so.
+    seen = []
+    compile_lowered = jax.stages.Lowered.compile
+
+    def spy(self, compiler_options=None):
+        seen.append(compiler_options)
+        return compile_lowered(self, compiler_options=compiler_options)
+
+    monkeypatch.setattr(jax.stages.Lowered, "compile", spy)
+    monkeypatch.setattr(bench, "MIN_TIMED_S", 0.0)
+    path = tmp_path / "bench.json"
+    assert bench.run(_args(batches="2", steps=2, json=path, loop="crawler", no_numpy=True, cpu_vector_width=512)) == 0
+    assert "XLA:CPU vector width 512 bits" in capsys.readouterr().out
+    assert json.loads(path.read_text())["config"]["cpu_vector_width"] == 512
+    assert seen and all(options == {"xla_cpu_prefer_vector_width": 512} for options in seen)
+
+
 def test_timed_forward_does_not_materialise_the_record():
     """The timed function returns the final state only: XLA drops the per-tick record, so the executable's
     temporary memory does not grow with the number of steps."""
