@@ -528,9 +528,24 @@ class Problem:
     num_steps: int
     mode: str = "reverse"
     nonfinite: str = "skip_batch"
+    devices: str = "one"
 
 
 NONFINITE = ("skip_batch", "drop_rollouts")
+# Where a batch runs: "one" device (results independent of the machine's device count, bitwise), or split over
+# "all" local devices (engine.split_over_devices: each device a program of its own on B / devices rollouts; on the
+# project's 2-core VM ~2x the rollouts per second, but each device compiles another batch shape, so float32
+# results move at rounding level with the device count).
+DEVICES = ("one", "all")
+
+
+def _over_devices(problem: Problem, batched_fn, in_axes):
+    """``batched_fn`` as is (``devices = "one"``) or split over the local devices (``"all"``)."""
+    if problem.devices == "one":
+        return batched_fn
+    if problem.devices != "all":
+        raise ValueError(f"devices {problem.devices!r}: allowed {', '.join(DEVICES)}")
+    return engine.split_over_devices(batched_fn, in_axes)
 
 
 def batch_objective(problem: Problem, raw, base_params, initial_state, key):
@@ -538,10 +553,9 @@ def batch_objective(problem: Problem, raw, base_params, initial_state, key):
     params = problem.parameterisation.apply(base_params, raw)
     params, states, keys = problem.distribution.draw(problem.kind, key, problem.batch, params, initial_state)
     params_axes, state_axes = problem.distribution.axes(problem.kind, params)
-    _, record = engine.batch_rollout(
-        problem.loop, params, states, keys, problem.num_steps, params_axes=params_axes, state_axes=state_axes,
-        remat=True,
-    )
+    rollouts = functools.partial(engine.batch_rollout, problem.loop, num_steps=problem.num_steps,
+                                 params_axes=params_axes, state_axes=state_axes, remat=True)
+    _, record = _over_devices(problem, rollouts, (params_axes, state_axes, 0))(params, states, keys)
     terms = jax.vmap(problem.kind.rollout_terms)(record)
     losses = problem.objective.rollout_loss(terms)
     return problem.objective.batch_loss(losses), {"losses": losses, "terms": terms}
@@ -568,7 +582,9 @@ def per_rollout_gradients(problem: Problem, raw, base_params, initial_state, key
         copies = jax.tree.map(lambda x: jnp.broadcast_to(x, (problem.batch,) + jnp.shape(x)), raw)
 
         def total(raw_rows):
-            losses, terms = jax.vmap(one, in_axes=(0, params_axes, state_axes, 0))(raw_rows, params, states, keys)
+            in_axes = (0, params_axes, state_axes, 0)
+            losses, terms = _over_devices(problem, jax.vmap(one, in_axes=in_axes), in_axes)(raw_rows, params, states,
+                                                                                           keys)
             return jnp.sum(losses), (losses, terms)
 
         (_, (losses, terms)), rows = jax.value_and_grad(total, has_aux=True)(copies)
@@ -576,7 +592,9 @@ def per_rollout_gradients(problem: Problem, raw, base_params, initial_state, key
     if problem.mode == "forward":
 
         def vector(raw_shared):
-            losses, terms = jax.vmap(one, in_axes=(None, params_axes, state_axes, 0))(raw_shared, params, states, keys)
+            in_axes = (None, params_axes, state_axes, 0)
+            losses, terms = _over_devices(problem, jax.vmap(one, in_axes=in_axes), in_axes)(raw_shared, params,
+                                                                                           states, keys)
             return losses, (losses, terms)
 
         rows, (losses, terms) = jax.jacfwd(vector, has_aux=True)(raw)

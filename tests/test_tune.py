@@ -134,6 +134,42 @@ def test_reverse_and_forward_mode_agree(setup):
         np.testing.assert_allclose(forward[name], reverse[name], rtol=1e-9, atol=0)
 
 
+def test_batches_split_over_the_devices_give_the_same_objective_and_gradient(setup):
+    # optimiser.devices = "all": each device runs its share of the batch; float64 value and gradient agree with
+    # the one-device batch in reverse mode, forward mode and per-rollout (drop_rollouts) mode (the gains are shared
+    # by the devices: their cotangent must be summed over them).
+    import dataclasses
+
+    assert setup.problem.batch % jax.local_device_count() == 0
+    key = jax.random.key(5)
+    raw = setup.problem.parameterisation.initial_raw(setup.built.params, jnp.float64)
+    args = (raw, setup.built.params, setup.built.initial_state, key)
+    for changes in ({}, {"mode": "forward"}, {"nonfinite": "drop_rollouts"}):
+        one = dataclasses.replace(setup.problem, **changes)
+        split = dataclasses.replace(one, devices="all")
+        value, gradient = tuning.objective_value_and_gradient(one, *args)
+        value_split, gradient_split = tuning.objective_value_and_gradient(split, *args)
+        assert float(value_split) == pytest.approx(float(value), rel=1e-12), changes
+        for name in gradient:
+            assert np.all(np.abs(np.asarray(gradient[name])) > 0), (changes, name)
+            np.testing.assert_allclose(gradient_split[name], gradient[name], rtol=1e-9, atol=0, err_msg=str(changes))
+
+
+def test_a_run_split_over_the_devices_compiles_its_step_once(tmp_path, capsys, caplog):
+    # The step's outputs come back replicated over the devices; the driver places its inputs that way from the
+    # start, so that XLA does not compile the step a second time at step 2 (it did: 17.7 s).
+    import logging
+
+    config = _write_config(tmp_path / "tune.toml", batch=4, steps=3)
+    argv = ["tune", str(config), "--out", str(tmp_path / "out"), "--set", "optimiser.devices=all"]
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        assert cli.main(argv) == 0, capsys.readouterr().err
+    compiles = [r.getMessage() for r in caplog.records if "XLA compilation of jit(train_step)" in r.getMessage()]
+    assert len(compiles) == 1, compiles
+    rows = [json.loads(line) for line in (tmp_path / "out" / "log.jsonl").read_text().splitlines()]
+    assert [row["step"] for row in rows] == [1, 2, 3] and all(row["finite"] for row in rows)
+
+
 @jax.custom_jvp
 def _poisoned_tangent(value, flag):
     """``value``, with a NaN tangent where ``flag`` (a rollout whose gradient overflowed, on purpose)."""
@@ -295,13 +331,15 @@ def test_sigkill_and_resume_reach_the_same_parameters_with_finite_gradients(tmp_
         ({"set": "gradients.points=[\"torque=surrogate\"]"}, "gradients.points"),
         ({"set": "gradients.points=[\"torque_clip=fancy\"]"}, "gradients.points"),
         ({"set": "gradients.nonfinite=ignore"}, "gradients.nonfinite"),
+        ({"set": "optimiser.devices=some"}, "optimiser.devices"),
+        ({"set": ["optimiser.devices=all", "optimiser.batch=3"]}, "optimiser.batch = 3"),
     ],
 )
 def test_bad_input_is_a_one_line_error_naming_it(tmp_path, capsys, change, named):
     config = _write_config(tmp_path / "tune.toml", extra=change.get("extra", ""))
     argv = ["tune", str(config), "--out", str(tmp_path / "out")]
-    if "set" in change:
-        argv += ["--set", change["set"]]
+    for override in [change["set"]] if isinstance(change.get("set"), str) else change.get("set", []):
+        argv += ["--set", override]
     code = cli.main(argv)
     err = capsys.readouterr().err
     assert code == 2

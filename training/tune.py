@@ -18,7 +18,9 @@ Config (TOML; every key validated, one-line errors naming the key, exit code 2):
     mode = "reverse"                # or "forward" (jax.jacfwd: one JVP per tuned component)
     seed = 0                        # batches' PRNG seed
     [optimiser]  learning_rate (> 0; a step in log-gain), steps, batch, horizon [s] (may be shorter than the
-                 experiment), grad_clip (global norm; 0 = off), schedule ("constant" | "cosine"), final_fraction
+                 experiment), grad_clip (global norm; 0 = off), schedule ("constant" | "cosine"), final_fraction,
+                 devices = "one" | "all"   (each batch on one device, or split over the local devices by
+                 jaxtrack.engine.split_over_devices; see :mod:`jaxtrack.tuning`)
     [objective]  tracking [1/m], effort [1/(N m)²], velocity [s²/m²], cvar_alpha (0 = off), cvar_weight
     [distribution]  friction, shear_modulus, lateral_friction, rolling_resistance = [low, high] (uniform per
                  rollout; absent = the experiment's value), initial_speed = [low, high] [m/s],
@@ -146,6 +148,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "grad_clip": _f(1.0, "", 0.0, 1e12, "clip_by_global_norm threshold (0 = off)"),
         "schedule": _s("cosine", ("constant", "cosine"), "learning-rate schedule"),
         "final_fraction": _f(0.1, "", 0.0, 1.0, "cosine: final learning rate / initial"),
+        "devices": _s("one", tuning.DEVICES, "'one': every batch on one device (results independent of the "
+                      "machine's core count); 'all': each batch split over the local devices, ~devices x faster, "
+                      "results then depend on the device count at float rounding (batch must divide)"),
     },
     "objective": {
         "tracking": _f(1.0, "1/m", 0.0, 1e12, "weight of the mean positioning error"),
@@ -411,7 +416,11 @@ def prepare(cfg: dict, parameterisation=None, experiment_overrides=()) -> Setup:
         num_steps=num_steps,
         mode=tune["mode"],
         nonfinite=cfg["gradients"]["nonfinite"],
+        devices=opt["devices"],
     )
+    if problem.devices == "all" and problem.batch % jax.local_device_count():
+        raise ConfigError(f"optimiser.batch = {problem.batch}: with optimiser.devices = \"all\" it must be a multiple "
+                          f"of the {jax.local_device_count()} local devices")
     optimiser = tuning.OptimiserSpec(opt["learning_rate"], opt["steps"], opt["schedule"], opt["grad_clip"],
                                      opt["final_fraction"])
     identity_cfg = {k: v for k, v in cfg.items() if k != "source"}
@@ -576,6 +585,12 @@ def optimise(setup: Setup, out: Path, *, resume: bool, progress=_stderr, warn=No
             state = restored.state
             previous_wall = float(restored.metadata.get("train_wall_s", 0.0))
             progress(f"tune: resuming from {restored.path.name} (step {restored.step})")
+    base_params, initial_state = built.params, built.initial_state
+    if problem.devices == "all":
+        # Everything replicated over the devices from the first step on: the step's outputs come back that way, and
+        # inputs placed alike keep jit from compiling the step a second time (measured: 17.7 s at step 2 otherwise).
+        replicated = jax.sharding.NamedSharding(engine.batch_mesh(), jax.sharding.PartitionSpec())
+        state, base_params, initial_state = jax.device_put((state, base_params, initial_state), replicated)
     start_step = int(state.step)
     _truncate_log(log_path, start_step)
     if start_step == 0:
@@ -589,7 +604,7 @@ def optimise(setup: Setup, out: Path, *, resume: bool, progress=_stderr, warn=No
     with open(log_path, "a") as log:
         while int(state.step) < total:
             tick = time.perf_counter()
-            state, info = tuning.train_step(problem, optimiser, state, built.params, built.initial_state)
+            state, info = tuning.train_step(problem, optimiser, state, base_params, initial_state)
             info = {k: v.item() for k, v in jax.device_get(info).items()}
             step = int(state.step)
             step_wall = time.perf_counter() - tick
