@@ -539,13 +539,16 @@ NONFINITE = ("skip_batch", "drop_rollouts")
 DEVICES = ("one", "all")
 
 
+def _split(problem: Problem) -> bool:
+    """Whether ``problem``'s batches are split over the local devices (``devices = "all"``)."""
+    if problem.devices not in DEVICES:
+        raise ValueError(f"devices {problem.devices!r}: allowed {', '.join(DEVICES)}")
+    return problem.devices == "all"
+
+
 def _over_devices(problem: Problem, batched_fn, in_axes):
     """``batched_fn`` as is (``devices = "one"``) or split over the local devices (``"all"``)."""
-    if problem.devices == "one":
-        return batched_fn
-    if problem.devices != "all":
-        raise ValueError(f"devices {problem.devices!r}: allowed {', '.join(DEVICES)}")
-    return engine.split_over_devices(batched_fn, in_axes)
+    return engine.split_over_devices(batched_fn, in_axes) if _split(problem) else batched_fn
 
 
 def batch_objective(problem: Problem, raw, base_params, initial_state, key):
@@ -553,9 +556,11 @@ def batch_objective(problem: Problem, raw, base_params, initial_state, key):
     params = problem.parameterisation.apply(base_params, raw)
     params, states, keys = problem.distribution.draw(problem.kind, key, problem.batch, params, initial_state)
     params_axes, state_axes = problem.distribution.axes(problem.kind, params)
-    rollouts = functools.partial(engine.batch_rollout, problem.loop, num_steps=problem.num_steps,
-                                 params_axes=params_axes, state_axes=state_axes, remat=True)
-    _, record = _over_devices(problem, rollouts, (params_axes, state_axes, 0))(params, states, keys)
+    batch_rollout = engine.sharded_batch_rollout if _split(problem) else engine.batch_rollout
+    _, record = batch_rollout(
+        problem.loop, params, states, keys, problem.num_steps, params_axes=params_axes, state_axes=state_axes,
+        remat=True,
+    )
     terms = jax.vmap(problem.kind.rollout_terms)(record)
     losses = problem.objective.rollout_loss(terms)
     return problem.objective.batch_loss(losses), {"losses": losses, "terms": terms}

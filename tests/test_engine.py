@@ -468,7 +468,7 @@ def _sharded_and_sliced(dtype, num_steps):
     """(sharded result, per-device results concatenated) of the friction batch: the sharded rollout, and
     batch_rollout jitted alone on each device's slice with the same arguments (parameters passed, not closed over:
     XLA folds closed-over constants differently)."""
-    base, batched, axes = friction_batch(dtype)
+    _, batched, axes = friction_batch(dtype)
     keys = jax.random.split(jax.random.PRNGKey(3), len(FRICTIONS))
     rest = tracked.rest_state(dtype=dtype)
     count = jax.local_device_count()
@@ -522,7 +522,7 @@ def test_sharded_batch_rollout_gradient_equals_the_unsharded_one_float64():
 def test_sharded_batch_rollout_has_no_cross_device_communication():
     # The reason it exists: shard_batch + jit makes XLA's SPMD partitioner put an all-reduce into the condition of
     # the crawler Newton loop (it stops when the whole batch has converged), a meeting of the devices at every trip.
-    base, batched, axes = friction_batch(jnp.float32)
+    _, batched, axes = friction_batch(jnp.float32)
     keys = jax.random.split(jax.random.PRNGKey(0), len(FRICTIONS))
     rest = tracked.rest_state(dtype=jnp.float32)
 
@@ -541,7 +541,7 @@ def test_sharded_batch_rollout_has_no_cross_device_communication():
 
 
 def test_sharded_batch_rollout_rejects_a_batch_that_does_not_split():
-    base, batched, axes = friction_batch(F64)
+    base = friction_batch(F64)[0]
     count = jax.local_device_count()
     assert count > 1, "needs two host devices (jaxtrack exposes one per CPU core; the project's machines have two)"
     keys = jax.random.split(jax.random.PRNGKey(0), count + 1)
