@@ -33,8 +33,9 @@ The wheel–soil contact of one wheel: s = (rω − V_x)/max(|rω|, |V_x|, ε), 
 steady-state Wong–Reece wheel is evaluated for forward travel at S(s) and reverse travel at S(−s) (S the C¹ soft
 clip into (−0.9, 1)) and blended by w = ½(1 + tanh(V_x/v_s)): F_DP = w F⁺ − (1 − w) F⁻, T likewise, F_L = w F⁺ +
 (1 − w) F⁻. Each evaluation (:func:`_wheel_forces`) solves the entry angle θ₁ of F_z(θ₁) = N by the same bracketed,
-safeguarded Newton iteration on [0, π/2] from Bekker's static sinkage, in pairs of trips until a pair changes
-nothing or ``SOLVER_ITERATIONS`` trips (:func:`_entry_angle`), then integrates the Bekker normal stress, the
+safeguarded Newton iteration on [0, π/2] from Bekker's static sinkage, in pairs of trips, each lane stopping after
+a Newton step of at most 4 ulps or a pair that changed nothing, at most ``SOLVER_ITERATIONS`` trips
+(:func:`_entry_angle`), then integrates the Bekker normal stress, the
 Janosi–Hanamoto shear and Ishigami's lateral shear over the front and rear regions with the same graded 24-node
 Gauss–Legendre rules (:func:`_stress_integrals`).
 
@@ -68,8 +69,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from jaxtrack.plants.rover import _CORRECTION_TOLERANCE, FAST_STATES, NEWTON_TRIPS, SLIP_BOUNDS, SLIP_SOFT_BAND
-from jaxtrack.terramechanics import _GRADED_WEIGHTS, _GRADING, _MAX_STRESS_RATIO_BOUNDS, MAX_ENTRY_ANGLE, \
-    SOLVER_ITERATIONS
+from jaxtrack.terramechanics import _GRADED_WEIGHTS, _GRADING, _MAX_STRESS_RATIO_BOUNDS, ENTRY_TOLERANCE_ULPS, \
+    MAX_ENTRY_ANGLE, SOLVER_ITERATIONS
 
 # --------------------------------------------------------------------------------------------------------------
 # States
@@ -451,12 +452,16 @@ def _stress_integrals(c: PlantConstants, terms: _SlipTerms, theta1, tan_beta=Non
 
 
 def _entry_angle(c: PlantConstants, terms: _SlipTerms, load):
-    """θ₁ with F_z(θ₁) = N (``terramechanics.entry_angle``): the safeguarded Newton iteration in pairs of trips,
-    stopping once no lane moved in a pair, at most ``SOLVER_ITERATIONS`` trips."""
+    """θ₁ with F_z(θ₁) = N (``terramechanics.entry_angle``): the safeguarded Newton iteration in pairs of trips, each
+    lane frozen after a Newton step of at most ``ENTRY_TOLERANCE_ULPS`` ulps of θ₁ or a pair that left it unchanged;
+    the pairs stop once every lane has stopped, at most ``SOLVER_ITERATIONS`` trips."""
     x = _bekker_entry_angle(c, terms, load)
     lower, upper = np.zeros_like(x), np.full_like(x, MAX_ENTRY_ANGLE)
+    done = np.zeros(x.shape, bool)
+    tolerance_factor = ENTRY_TOLERANCE_ULPS * np.finfo(x.dtype).eps
+    tiny = np.finfo(x.dtype).tiny
 
-    def trip(x, lower, upper):
+    def trip(x, lower, upper, done):
         integrals = _stress_integrals(c, terms, x, mode="vertical")
         value, slope = integrals.vertical - load, integrals.vertical_t
         below = value < 0
@@ -464,15 +469,17 @@ def _entry_angle(c: PlantConstants, terms: _SlipTerms, load):
         upper = np.where(below, upper, x)
         newton = x - value / slope
         inside = (slope > 0) & (newton >= lower) & (newton <= upper)
-        return np.where(inside, newton, 0.5 * (lower + upper)), lower, upper
+        new = np.where(inside, newton, 0.5 * (lower + upper))
+        converged = inside & (np.abs(newton - x) <= tolerance_factor * np.maximum(np.abs(newton), tiny))
+        return np.where(done, x, new), lower, upper, done | converged
 
     count = 0
     while count < SOLVER_ITERATIONS:
-        new = trip(*trip(x, lower, upper))
-        moving = (new[0] != x) | (new[1] != lower) | (new[2] != upper)
-        x, lower, upper = new
+        new = trip(*trip(x, lower, upper, done))
+        unchanged = (new[0] == x) & (new[1] == lower) & (new[2] == upper)
+        x, lower, upper, done = new[0], new[1], new[2], new[3] | unchanged
         count += 2
-        if not moving.any():
+        if done.all():
             break
     return x
 

@@ -35,8 +35,8 @@ substitution θ − θ_end ∝ u³ at its outer end (θ₁ for the front, θ₂ 
 The split at θ_m puts σ's kink on a region boundary. cos θ − cos θ₁ is evaluated as 2 sin(θ₁ − δ/2) sin(δ/2), δ = θ₁ − θ, which stays positive in float32.
 
 The entry angle θ₁ solves W = F_z(θ₁) (F_z increases with θ₁ at fixed s) by a bracketed, safeguarded Newton
-iteration on [0, π/2] with at most ``SOLVER_ITERATIONS`` trips (a ``lax.while_loop`` that stops at the iteration's
-fixed point, with the result of all trips bitwise; see ``_safeguarded_newton``), started from Bekker's closed-form
+iteration on [0, π/2] with at most ``SOLVER_ITERATIONS`` trips (a ``lax.while_loop`` in which each element stops
+after a Newton step of a few ulps or at the iteration's fixed point; see ``_safeguarded_newton``), started from Bekker's closed-form
 static sinkage; it is wrapped in ``jax.lax.custom_root`` so derivatives come from the implicit function theorem,
 dθ₁/dp = −(∂F_z/∂p)/(∂F_z/∂θ₁), not from the iterations. When even θ₁ = π/2 (sinkage = r) cannot carry the load
 the solver returns π/2 and ``WheelForces.vertical_residual`` is negative; :func:`validate_operating_point` rejects
@@ -72,7 +72,8 @@ from jaxtrack.errors import ParameterError, check_ranges
 
 QUADRATURE_NODES = 24  # Gauss–Legendre nodes per contact region (front and rear)
 # Safeguarded Newton/bisection trips for θ₁; from Bekker's guess every preset is at < 1e-15 W after 6.
-SOLVER_ITERATIONS = 40  # an even number (the solver runs in pairs, stopping early at a fixed point)
+SOLVER_ITERATIONS = 40  # an even number (the solver runs in pairs, each element stopping early; _safeguarded_newton)
+ENTRY_TOLERANCE_ULPS = 4  # an element stops after a Newton step of at most this many ulps of θ₁
 MAX_ENTRY_ANGLE = 0.5 * math.pi  # [rad] upper end of the θ₁ bracket: sinkage equal to the wheel radius
 _GRADING_POWER = 3  # θ − θ_end ∝ u^3 near the singular end of each region
 _MAX_STRESS_RATIO_BOUNDS = (0.01, 0.99)  # clip of θ_m/θ₁
@@ -403,21 +404,33 @@ def _bekker_entry_angle(soil_params, wheel_params, load, slip):
 
 def _safeguarded_newton(residual, guess):
     """Root of the increasing ``residual`` on [0, π/2]: Newton steps kept inside the bracket, bisection otherwise
-    (residual(0) = −W < 0 is implied, not evaluated). At most ``SOLVER_ITERATIONS`` trips, run in pairs by a
-    ``lax.while_loop`` that stops once a pair has left (θ₁, lower, upper) unchanged: the iteration is then at a fixed
-    point or a 2-cycle, so the remaining pairs would return the same values and the result is bitwise that of all
-    ``SOLVER_ITERATIONS`` trips (typically 4–8 of them; under ``vmap`` the slowest lane decides)."""
+    (residual(0) = −W < 0 is implied, not evaluated), at most ``SOLVER_ITERATIONS`` trips, run in pairs by a
+    ``lax.while_loop``.
+
+    Each element stops on its own, and its θ₁ is frozen (later trips leave it unchanged), after the first trip
+    whose Newton step was taken and no longer than :data:`ENTRY_TOLERANCE_ULPS` units in the last place of θ₁, or
+    once a pair of trips has left its (θ₁, lower, upper) unchanged (a fixed point or a 2-cycle of the iteration,
+    the stop used alone before). Newton converges quadratically here, so the step before a 4-ulp step is already at
+    rounding level: the result is as accurate as the fixed point's (``tests/test_wheel_soil.py``, against the
+    float64 root), and from Bekker's guess a 4096-batch of rover operating points needs at most 6 trips instead of
+    10 (float32; 6 instead of 10 in float64). The loop runs while any element (under ``vmap``: any wheel of any
+    rollout) still moves; an element's result depends on its own iterates only, so it is the same in any batch."""
     one = jnp.ones_like(guess)
+    tolerance_factor = ENTRY_TOLERANCE_ULPS * jnp.finfo(jnp.result_type(guess)).eps
+    tiny = jnp.finfo(jnp.result_type(guess)).tiny
 
     def trip(carry):
-        x, lower, upper = carry
+        x, lower, upper, done = carry
         value, slope = jax.jvp(residual, (x,), (one,))
         below = value < 0
         lower = jnp.where(below, x, lower)
         upper = jnp.where(below, upper, x)
         newton = x - value / slope
         inside = (slope > 0) & (newton >= lower) & (newton <= upper)
-        return jnp.where(inside, newton, 0.5 * (lower + upper)), lower, upper
+        new = jnp.where(inside, newton, 0.5 * (lower + upper))
+        converged = inside & (jnp.abs(newton - x) <= tolerance_factor * jnp.maximum(jnp.abs(newton), tiny))
+        # Only θ₁ is frozen: a stopped element's bracket is not read again for its result.
+        return jnp.where(done, x, new), lower, upper, done | converged
 
     def unfinished(state):
         count, _, moving = state
@@ -426,11 +439,12 @@ def _safeguarded_newton(residual, guess):
     def pair(state):
         count, carry, _ = state
         new = trip(trip(carry))
-        moving = functools.reduce(jnp.logical_or, [a != b for a, b in zip(carry, new)])
-        return count + 2, new, moving
+        unchanged = functools.reduce(jnp.logical_and, [a == b for a, b in zip(carry[:3], new[:3])])
+        done = new[3] | unchanged
+        return count + 2, (*new[:3], done), jnp.any(~done)
 
-    start = (guess, jnp.zeros_like(guess), jnp.full_like(guess, MAX_ENTRY_ANGLE))
-    _, (root, _, _), _ = jax.lax.while_loop(unfinished, pair, (jnp.zeros((), jnp.int32), start, jnp.ones((), bool)))
+    start = (guess, jnp.zeros_like(guess), jnp.full_like(guess, MAX_ENTRY_ANGLE), jnp.zeros(jnp.shape(guess), bool))
+    _, (root, *_), _ = jax.lax.while_loop(unfinished, pair, (jnp.zeros((), jnp.int32), start, jnp.ones((), bool)))
     return root
 
 

@@ -174,6 +174,32 @@ def test_float32_runs_finite_and_close_to_float64():
     assert grad32.dtype == jnp.float32 and np.isfinite(float(grad32))
 
 
+@pytest.mark.parametrize("name", sorted(tm.SOILS))
+def test_float32_entry_angle_is_the_float64_root_to_rounding(name):
+    """Each element stops after a Newton step of at most ENTRY_TOLERANCE_ULPS ulps (or at the iteration's fixed
+    point): in float32 the entry angle is still the float64 root to a few ulps over loads 20–160 N and slips
+    −0.6…0.9 (measured at most 2.8 ulps, heavy clay, the same as iterating to the fixed point), and an element's
+    result is the same bitwise whatever else is in the batch."""
+    rng = np.random.default_rng(7)
+    load, slip = rng.uniform(20.0, 160.0, 512), rng.uniform(-0.6, 0.9, 512)
+    roots = {}
+    for dtype in (jnp.float32, jnp.float64):
+        soil = tm.soil(name, dtype)
+        wheel = tm.WheelParams(jnp.asarray(RADIUS, dtype), jnp.asarray(WIDTH, dtype))
+        solve = jax.jit(jax.vmap(lambda w, s, soil=soil, wheel=wheel: tm.entry_angle(soil, wheel, w, s)))
+        roots[dtype] = solve(jnp.asarray(load, dtype), jnp.asarray(slip, dtype))
+        if dtype == jnp.float32:
+            # The second half of the batch replaced by other operating points: the first half is unchanged.
+            other = solve(jnp.asarray(np.r_[load[:256], load[256:][::-1] * 0.5], dtype),
+                          jnp.asarray(np.r_[slip[:256], -slip[256:]], dtype))
+            np.testing.assert_array_equal(np.asarray(other[:256]), np.asarray(roots[dtype][:256]))
+    exact = np.asarray(roots[jnp.float64])
+    carried = exact < 0.999 * tm.MAX_ENTRY_ANGLE  # loads the soil cannot carry return π/2 (validated elsewhere)
+    assert carried.sum() >= 128  # snow carries a third of these loads on this wheel, the other presets all
+    error = np.abs(np.asarray(roots[jnp.float32], np.float64) - exact)[carried]
+    assert np.all(error <= 4.0 * np.finfo(np.float32).eps * exact[carried])
+
+
 def test_vmap_over_a_batch_of_soils_matches_one_at_a_time():
     names = ["dry_sand", "hit_lss1", "lete_sand", "heavy_clay"]
     soils = [tm.soil(name, jnp.float64) for name in names]
