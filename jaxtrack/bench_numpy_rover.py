@@ -451,11 +451,15 @@ def _stress_integrals(c: PlantConstants, terms: _SlipTerms, theta1, tan_beta=Non
     return _Integrals(**result)
 
 
-def _entry_angle(c: PlantConstants, terms: _SlipTerms, load):
+def _entry_angle(c: PlantConstants, terms: _SlipTerms, load, guess=None):
     """θ₁ with F_z(θ₁) = N (``terramechanics.entry_angle``): the safeguarded Newton iteration in pairs of trips, each
     lane frozen after a Newton step of at most ``ENTRY_TOLERANCE_ULPS`` ulps of θ₁ or a pair that left it unchanged;
-    the pairs stop once every lane has stopped, at most ``SOLVER_ITERATIONS`` trips."""
+    the pairs stop once every lane has stopped, at most ``SOLVER_ITERATIONS`` trips. Started from ``guess`` where it
+    is finite and positive (a warm start), else from Bekker's static sinkage."""
     x = _bekker_entry_angle(c, terms, load)
+    if guess is not None:
+        warm = np.isfinite(guess) & (guess > 0)
+        x = np.where(warm, np.minimum(np.where(warm, guess, 1.0), MAX_ENTRY_ANGLE), x).astype(x.dtype)
     lower, upper = np.zeros_like(x), np.full_like(x, MAX_ENTRY_ANGLE)
     done = np.zeros(x.shape, bool)
     tolerance_factor = ENTRY_TOLERANCE_ULPS * np.finfo(x.dtype).eps
@@ -497,16 +501,17 @@ class _WheelForces(NamedTuple):
     lateral_s: Any = None
     sinkage_s: Any = None
     lateral_b: Any = None
+    entry_angle: Any = None  # θ₁, where a warm-started solve at a nearby point may begin
 
 
-def _wheel_forces(c: PlantConstants, load, slip, tan_beta, derivatives: bool) -> _WheelForces:
+def _wheel_forces(c: PlantConstants, load, slip, tan_beta, derivatives: bool, entry_guess=None) -> _WheelForces:
     terms = _slip_terms(c, slip)
-    theta1 = _entry_angle(c, terms, load)
+    theta1 = _entry_angle(c, terms, load, entry_guess)
     integrals = _stress_integrals(c, terms, theta1, tan_beta, "all" if derivatives else "values")
     half = np.sin(0.5 * theta1)
     sinkage = 2.0 * c.radius_lane * half**2
     if not derivatives:
-        return _WheelForces(integrals.drawbar_pull, integrals.torque, integrals.lateral, sinkage)
+        return _WheelForces(integrals.drawbar_pull, integrals.torque, integrals.lateral, sinkage, entry_angle=theta1)
     theta1_s = -(integrals.vertical_s / integrals.vertical_t)  # the implicit function theorem on F_z(θ₁, s) = N
     return _WheelForces(
         integrals.drawbar_pull, integrals.torque, integrals.lateral, sinkage,
@@ -515,6 +520,7 @@ def _wheel_forces(c: PlantConstants, load, slip, tan_beta, derivatives: bool) ->
         integrals.lateral_s + integrals.lateral_t * theta1_s,
         2.0 * c.radius_lane * (2.0 * half * (np.cos(0.5 * theta1) * 0.5)) * theta1_s,
         integrals.lateral_b,
+        theta1,
     )
 
 
@@ -531,9 +537,12 @@ def _soft_clip_slip(slip):
     return value, np.where(below, lower, np.where(above, upper, 1.0))
 
 
-def wheel_contact(c: PlantConstants, load, wheel_speed, longitudinal, lateral, derivatives: bool = False):
+def wheel_contact(c: PlantConstants, load, wheel_speed, longitudinal, lateral, derivatives: bool = False,
+                  entry_guess=None):
     """The contacts of the three wheels (``rover.wheel_contact``): (B, 3, 6) = (F_DP, F_L, T, slip, β, sinkage) and,
-    with ``derivatives``, their Jacobian (B, 3, 6, 3) in (ω, V_x, V_y). Inputs (B, 3)."""
+    with ``derivatives``, their Jacobian (B, 3, 6, 3) in (ω, V_x, V_y) and the entry angles (B, 3, 2) of the
+    forward and reverse geometries. Inputs (B, 3); ``entry_guess`` (B, 3, 2) starts the entry-angle solves (None:
+    Bekker's guess)."""
     floor = _up(c.slip_velocity_floor, 1)
     radius = _up(c.wheel_radius, 1)
     rim = radius * wheel_speed
@@ -547,7 +556,7 @@ def wheel_contact(c: PlantConstants, load, wheel_speed, longitudinal, lateral, d
     ratio = lateral / rho
     slip_angle = np.arctan(ratio)
     tan_beta = np.tan(slip_angle)[..., None]
-    forces = _wheel_forces(c, load[..., None], slips, tan_beta, derivatives)
+    forces = _wheel_forces(c, load[..., None], slips, tan_beta, derivatives, entry_guess)
     scale = _up(c.rest_velocity_scale, 1)
     blend = np.tanh(longitudinal / scale)
     forward = 0.5 * (1.0 + blend)
@@ -598,7 +607,7 @@ def wheel_contact(c: PlantConstants, load, wheel_speed, longitudinal, lateral, d
         ],
         axis=-2,
     )
-    return contact, jacobian
+    return contact, jacobian, forces.entry_angle
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -717,11 +726,12 @@ class _Contact(NamedTuple):
     motor_torque: np.ndarray
 
 
-def _linearise(c: PlantConstants, f: _Frozen, fast, dt, point):
-    """Residual r = z − z₀ − h f(z) (B, 9), its Jacobian (B, 9, 9), the contact and its Jacobian (``_linearise_step``)."""
+def _linearise(c: PlantConstants, f: _Frozen, fast, dt, point, entry_guess=None):
+    """Residual r = z − z₀ − h f(z) (B, 9), its Jacobian (B, 9, 9), the contact, its Jacobian and the entry angles
+    (B, 3, 2), the entry-angle solves started from ``entry_guess`` (``_linearise_step``)."""
     dtype = c.dtype
     omega, longitudinal, lateral = _kinematics(c, f, point)
-    wheel, wheel_k = wheel_contact(c, f.loads, omega, longitudinal, lateral, derivatives=True)
+    wheel, wheel_k, entry = wheel_contact(c, f.loads, omega, longitudinal, lateral, True, entry_guess)
     wheel_z = wheel_k @ _kinematics_jacobian(f, dtype)  # (B, 3, 6, 9)
     rates, torque, torque_slope, winding_up = _rates(c, f, point, wheel[..., :3])
     drawbar_z, lateral_z, torque_z = wheel_z[:, :, 0], wheel_z[:, :, 1], wheel_z[:, :, 2]
@@ -753,7 +763,7 @@ def _linearise(c: PlantConstants, f: _Frozen, fast, dt, point):
         np.swapaxes(wheel_z[:, :, :3], 1, 2).reshape(-1, 9, FAST_STATES), wheel_z[:, :, 3], wheel_z[:, :, 4],
         wheel_z[:, :, 5], motor_jacobian,
     )
-    return value, jacobian, contact, contact_jacobian
+    return value, jacobian, contact, contact_jacobian, entry
 
 
 def _pick(mask, new, old):
@@ -777,31 +787,33 @@ class _NewtonCarry(NamedTuple):
     length: np.ndarray
     trips: np.ndarray
     converged: np.ndarray
+    entry: np.ndarray  # (B, 3, 2) entry angles of the last linearisation (``rover._newton``'s warm start)
 
 
 def _newton(c: PlantConstants, linearise, guess):
-    """Backward-Euler root by Newton's method with a backtracking line search (``rover._newton``): runs while any
-    rollout is unfinished; the finished ones keep their values."""
+    """Backward-Euler root by Newton's method with a backtracking line search (``rover._newton``, including its warm
+    start of each linearisation's entry-angle solves at the last one's angles): runs while any rollout is
+    unfinished; the finished ones keep their values."""
     scale, tolerance = c.scale, c.tolerance
     batch, dtype = guess.shape[0], guess.dtype
 
-    def evaluate(point):
-        value, jacobian, contact, contact_jacobian = linearise(point)
+    def evaluate(point, entry_guess):
+        value, jacobian, contact, contact_jacobian, entry = linearise(point, entry_guess)
         direction = -np.linalg.solve(jacobian, value[..., None])[..., 0]
         next_contact = _Contact(*(x + (j @ direction[:, :, None])[..., 0] for x, j in zip(contact, contact_jacobian)))
-        return np.sum((value / scale) ** 2, axis=-1), direction, contact, next_contact
+        return np.sum((value / scale) ** 2, axis=-1), direction, contact, next_contact, entry
 
     zeros = _Contact(np.zeros((batch, 9), dtype), *(np.zeros((batch, 3), dtype) for _ in range(4)))
     carry = _NewtonCarry(guess, np.full(batch, np.inf, dtype), np.zeros_like(guess), zeros, zeros, guess, zeros,
                          np.zeros(batch, np.int32), np.zeros(batch, dtype), np.zeros(batch, np.int32),
-                         np.zeros(batch, bool))
+                         np.zeros(batch, bool), np.full((batch, 3, 2), np.nan, dtype))
     while True:
         active = ~carry.converged & (carry.trips < NEWTON_TRIPS)
         if not active.any():
             break
         length = carry.length
         trial = carry.point + length[:, None] * carry.direction
-        merit, direction, contact, next_contact = evaluate(trial)
+        merit, direction, contact, next_contact, entry = evaluate(trial, carry.entry)
         accept = merit <= (1.0 - 2e-4 * length) * carry.merit  # False for NaN
         quadratic = carry.merit * length**2 / (merit - carry.merit + 2.0 * carry.merit * length)
         shorter = np.minimum(0.5 * length, np.maximum(0.01 * length, np.where(np.isfinite(quadratic), quadratic, 0.0)))
@@ -818,6 +830,7 @@ def _newton(c: PlantConstants, linearise, guess):
             length=np.where(accept, dtype.type(1.0), shorter),
             trips=carry.trips + 1,
             converged=accept & np.all(np.abs(direction) <= tolerance, axis=-1),
+            entry=entry,
         )
         carry = _NewtonCarry(
             *(_pick_contact(active, a, b) if isinstance(a, _Contact) else _pick(active, a, b) for a, b in zip(new, carry))
@@ -858,7 +871,7 @@ def plant_step(c: PlantConstants, state: RoverState, control: Control, dt):
     frozen = _frozen(c, wheel_loads(c, heading, steer_mid), steer_mid, steer_rate, heading, control.wheel_speed)
     fast = _fast_vector(state)
     with np.errstate(all="ignore"):
-        new_fast, end = _newton(c, lambda point: _linearise(c, frozen, fast, dt, point), fast)
+        new_fast, end = _newton(c, lambda point, guess: _linearise(c, frozen, fast, dt, point, guess), fast)
     velocity, wheel_speed, integral = new_fast[:, 0:3], new_fast[:, 3:6], new_fast[:, 6:9]
     mid_heading = heading + 0.5 * dt * velocity[:, 2]
     cos_h, sin_h = np.cos(mid_heading), np.sin(mid_heading)

@@ -452,13 +452,16 @@ def _scalar_tangent_solve(linear, rhs):
     return rhs / linear(jnp.ones_like(rhs))
 
 
-def entry_angle(soil_params: SoilParams, wheel_params: WheelParams, load, slip):
+def entry_angle(soil_params: SoilParams, wheel_params: WheelParams, load, slip, guess=None):
     """θ₁ [rad] with F_z(θ₁) = W at slip s (vertical balance); implicit derivatives via ``jax.lax.custom_root``.
 
     Args:
       soil_params, wheel_params: as in :func:`contact_forces`.
       load: W [N], scalar vertical load.
       slip: s [-], scalar.
+      guess: optional θ₁ [rad] to start the Newton iteration from, e.g. the root of a nearby operating point (a
+        warm start: 2 trips instead of 6 from a guess 1e-4 off); not finite (or omitted): Bekker's static sinkage.
+        It only changes where the iteration starts, not its root (to rounding) nor the derivatives.
     """
     dtype = _common_dtype(soil_params, wheel_params, load, slip)
     soil_params, wheel_params = _cast(soil_params, dtype), _cast(wheel_params, dtype)
@@ -467,11 +470,17 @@ def entry_angle(soil_params: SoilParams, wheel_params: WheelParams, load, slip):
     def residual(theta1):
         return contact_forces(soil_params, wheel_params, theta1, slip).vertical_force - load
 
-    guess = jax.lax.stop_gradient(_bekker_entry_angle(soil_params, wheel_params, load, slip))
-    return jax.lax.custom_root(residual, guess, _safeguarded_newton, _scalar_tangent_solve)
+    start = _bekker_entry_angle(soil_params, wheel_params, load, slip)
+    if guess is not None:
+        guess = jnp.asarray(guess, dtype)
+        warm = jnp.isfinite(guess) & (guess > 0)
+        start = jnp.where(warm, jnp.minimum(jnp.where(warm, guess, 1.0), MAX_ENTRY_ANGLE), start)
+    return jax.lax.custom_root(residual, jax.lax.stop_gradient(start), _safeguarded_newton, _scalar_tangent_solve)
 
 
-def wheel_forces(soil_params: SoilParams, wheel_params: WheelParams, load, slip, slip_angle=0.0) -> WheelForces:
+def wheel_forces(
+    soil_params: SoilParams, wheel_params: WheelParams, load, slip, slip_angle=0.0, entry_guess=None
+) -> WheelForces:
     """Steady-state drawbar pull, torque, sinkage and entry angle of a rigid wheel on soil (Wong–Reece).
 
     Args:
@@ -480,6 +489,7 @@ def wheel_forces(soil_params: SoilParams, wheel_params: WheelParams, load, slip,
       load: W [N], scalar vertical load.
       slip: s [-], scalar in [−0.9, 1]: s = 1 − v/(rω) driving, s = rω/v − 1 skidding.
       slip_angle: β [rad], scalar, for the lateral force (Ishigami et al. 2007, no bulldozing).
+      entry_guess: optional start of the entry-angle iteration (:func:`entry_angle`'s ``guess``).
 
     Returns:
       :class:`WheelForces`; differentiable in every float input through the implicit entry-angle solve.
@@ -488,7 +498,7 @@ def wheel_forces(soil_params: SoilParams, wheel_params: WheelParams, load, slip,
     dtype = _common_dtype(soil_params, wheel_params, load, slip, slip_angle)
     soil_params, wheel_params = _cast(soil_params, dtype), _cast(wheel_params, dtype)
     load, slip, slip_angle = (jnp.asarray(x, dtype) for x in (load, slip, slip_angle))
-    theta1 = entry_angle(soil_params, wheel_params, load, slip)
+    theta1 = entry_angle(soil_params, wheel_params, load, slip, entry_guess)
     forces = contact_forces(soil_params, wheel_params, theta1, slip, slip_angle)
     return WheelForces(
         drawbar_pull=forces.drawbar_pull,

@@ -286,6 +286,35 @@ def test_stepper_converges_to_radau_at_first_order():
         assert 1.7 < coarse[index] / fine[index] < 2.3, (index, coarse[index], fine[index])
 
 
+def test_warm_started_entry_angles_change_only_where_the_solves_start(monkeypatch):
+    """Each linearisation of a step's Newton solve starts the wheels' entry-angle solves at the previous one's angles
+    (rover._newton). The same scenario as above with every solve started from Bekker's guess instead: the same
+    states after 200 steps to float64 rounding."""
+    params = rover.default_params("hit_lss1", 10.0, F64, steer_offset=0.03)
+    state = rover.RoverState(
+        pose=jnp.array([0.1, -0.2, 0.3]),
+        body_velocity=jnp.array([0.05, 0.003, 0.02]),
+        wheel_speed=jnp.array([0.40, 0.42, 0.36]),
+        wheel_angle=jnp.zeros(3),
+        steer_angle=jnp.asarray(-0.05),
+        motor_integral=jnp.array([0.001, -0.002, 0.0]),
+    )
+    control = rover.RoverControl(jnp.array([0.38, 0.41, 0.40]), jnp.asarray(0.1))
+
+    def run():
+        def body(_, carry):
+            return rover.step(params, carry, control, 1e-3)[0]
+
+        return np.asarray(rover.state_to_vector(jax.jit(lambda s: jax.lax.fori_loop(0, 200, body, s))(state)))
+
+    warm = run()
+    cold_linearise = rover._linearise_step
+    monkeypatch.setattr(rover, "_linearise_step", lambda *args, entry_guess=None: cold_linearise(*args[:5]))
+    cold = run()
+    assert np.all(np.isfinite(warm))
+    np.testing.assert_allclose(warm, cold, rtol=1e-12, atol=1e-13)
+
+
 def test_float32_plant_is_finite_and_close_to_float64():
     params32 = rover.default_params("hit_lss1", 0.0, jnp.float32, steer_offset=0.03)
     params64 = rover.default_params("hit_lss1", 0.0, F64, steer_offset=0.03)

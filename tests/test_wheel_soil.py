@@ -200,6 +200,18 @@ def test_float32_entry_angle_is_the_float64_root_to_rounding(name):
     assert np.all(error <= 4.0 * np.finfo(np.float32).eps * exact[carried])
 
 
+def test_entry_angle_guess_moves_only_the_start():
+    """A warm start (``guess``) reaches the same root and derivative as Bekker's start; a non-finite guess is
+    Bekker's start, bitwise."""
+    soil = tm.soil("hit_lss1", jnp.float64)
+    cold, cold_grad = jax.value_and_grad(tm.entry_angle, argnums=2)(soil, WHEEL, LOAD, 0.2)
+    for offset in (1e-4, -3e-2, 0.4):
+        warm, warm_grad = jax.value_and_grad(tm.entry_angle, argnums=2)(soil, WHEEL, LOAD, 0.2, cold * (1 + offset))
+        np.testing.assert_allclose(float(warm), float(cold), rtol=1e-14)
+        np.testing.assert_allclose(float(warm_grad), float(cold_grad), rtol=1e-12)
+    assert float(tm.entry_angle(soil, WHEEL, LOAD, 0.2, jnp.nan)) == float(cold)
+
+
 def test_vmap_over_a_batch_of_soils_matches_one_at_a_time():
     names = ["dry_sand", "hit_lss1", "lete_sand", "heavy_clay"]
     soils = [tm.soil(name, jnp.float64) for name in names]

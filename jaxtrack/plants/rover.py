@@ -483,6 +483,12 @@ def wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity,
       :class:`WheelContact`; slip and sinkage are the blend of the two geometries' values (slip in the travel
       direction: positive drives the wheel along its travel).
     """
+    return _wheel_contact(params, load, wheel_speed, longitudinal_velocity, lateral_velocity)[0]
+
+
+def _wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity, lateral_velocity, entry_guess=None):
+    """:func:`wheel_contact` and the entry angles θ₁ (2,) [rad] of its forward and reverse geometries; ``entry_guess``
+    (2,) starts their iterations (:func:`jaxtrack.terramechanics.entry_angle`; None: Bekker's guess)."""
     floor = params.slip_velocity_floor
     rim_speed = params.wheel_radius * wheel_speed
     denominator = jnp.maximum(jnp.maximum(jnp.abs(rim_speed), jnp.abs(longitudinal_velocity)), floor)
@@ -493,11 +499,14 @@ def wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity,
     # so both geometries see the same β (F_L is unchanged by the turn about the vertical, see the docstring).
     slip_angle = jnp.arctan(lateral_velocity / jnp.sqrt(longitudinal_velocity**2 + floor**2))
     wheel = tm.WheelParams(params.wheel_radius, params.wheel_width)
-    forces = jax.vmap(lambda s: tm.wheel_forces(params.soil, wheel, load, s, slip_angle))(slips)
+    if entry_guess is None:
+        forces = jax.vmap(lambda s: tm.wheel_forces(params.soil, wheel, load, s, slip_angle))(slips)
+    else:
+        forces = jax.vmap(lambda s, g: tm.wheel_forces(params.soil, wheel, load, s, slip_angle, g))(slips, entry_guess)
     forward = 0.5 * (1.0 + jnp.tanh(longitudinal_velocity / params.rest_velocity_scale))
     weights = jnp.stack([forward, 1.0 - forward])
     mirror = jnp.stack([forward, forward - 1.0])  # the reverse geometry's F_DP and T point the other way
-    return WheelContact(
+    contact = WheelContact(
         drawbar_pull=mirror @ forces.drawbar_pull,
         lateral_force=weights @ forces.lateral_force,
         soil_torque=mirror @ forces.torque,
@@ -505,6 +514,7 @@ def wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity,
         slip_angle=slip_angle,
         sinkage=weights @ forces.sinkage,
     )
+    return contact, forces.entry_angle
 
 
 def motor_torque(params: RoverParams, command, wheel_speed, motor_integral):
@@ -574,10 +584,11 @@ def _wheel_headings(frozen: _Frozen):
     return jnp.cos(headings), jnp.sin(headings)
 
 
-def _contact_vector(params: RoverParams, load, kinematics):
-    """One wheel's (F_DP, F_L, T, slip, slip angle, sinkage) (6,) from its (ω, V_x, V_y) (3,)."""
-    contact = wheel_contact(params, load, kinematics[0], kinematics[1], kinematics[2])
-    return jnp.stack(list(contact[:3]) + list(contact[3:]))
+def _contact_vector(params: RoverParams, load, kinematics, entry_guess=None):
+    """One wheel's (F_DP, F_L, T, slip, slip angle, sinkage) (6,) from its (ω, V_x, V_y) (3,), and its entry angles
+    (2,) (:func:`_wheel_contact`)."""
+    contact, entry = _wheel_contact(params, load, kinematics[0], kinematics[1], kinematics[2], entry_guess)
+    return jnp.stack(list(contact[:3]) + list(contact[3:])), entry
 
 
 def _fast_rates(params: RoverParams, frozen: _Frozen, fast, wheel_forces):
@@ -609,7 +620,9 @@ def _fast_rates(params: RoverParams, frozen: _Frozen, fast, wheel_forces):
 
 def _fast_rhs(params: RoverParams, frozen: _Frozen, fast):
     """d/dt of the fast states z (9,) and the wheel forces (9,) = (F_DP (3), F_L (3), T (3)) plus contacts."""
-    contact = jax.vmap(_contact_vector, in_axes=(None, 0, 0))(params, frozen.loads, _wheel_kinematics(params, frozen, fast))
+    contact, _ = jax.vmap(_contact_vector, in_axes=(None, 0, 0))(
+        params, frozen.loads, _wheel_kinematics(params, frozen, fast)
+    )
     rate, torque = _fast_rates(params, frozen, fast, contact[:, :3])
     record = WheelContact(*(contact[:, k] for k in range(6)))
     return rate, (contact[:, :3].T.reshape(-1), record, torque)
@@ -689,11 +702,12 @@ class _NewtonCarry(NamedTuple):
     length: jax.Array  # the step length of the next trial
     trips: jax.Array
     converged: jax.Array
+    entry: jax.Array  # (3, 2) entry angles of the last linearisation, where the next one's iterations start
 
 
 def _newton(linearise, guess) -> _NewtonCarry:
-    """Backward-Euler root by Newton's method with a backtracking line search; ``linearise(z)`` returns the residual,
-    its Jacobian, the contact and the contact's Jacobian at z (:func:`_linearise_step`).
+    """Backward-Euler root by Newton's method with a backtracking line search; ``linearise(z, entry_guess)`` returns
+    the residual, its Jacobian, the contact, the contact's Jacobian and the entry angles at z (:func:`_linearise_step`).
 
     Each trip linearises at one trial point and takes the Newton correction there; trip 0 evaluates ``guess`` (the
     previous state), so the first correction is the linearly implicit Euler step. A trial is accepted if the weighted
@@ -703,29 +717,34 @@ def _newton(linearise, guess) -> _NewtonCarry:
     correction is within the tolerances — the returned point and contact then include that last correction
     (linearised contact; the error is quadratic in the correction) — or after ``NEWTON_TRIPS`` trips, returning the
     best accepted point, or the linearly implicit step if no correction was accepted (rather than standing still).
+
+    Each linearisation after the first starts the wheels' entry-angle iterations from the entry angles of the one
+    before (a warm start: the trial points of one step are close, so 2 trips instead of 6 from Bekker's guess); the
+    roots, hence the results, are the same to float rounding, and each element's depend only on its own trials.
     """
     dtype = guess.dtype
     scale = jnp.asarray(_CORRECTION_TOLERANCE, dtype)
     tolerance = scale * jnp.sqrt(jnp.finfo(dtype).eps / jnp.finfo(jnp.float32).eps).astype(dtype)
 
-    def evaluate(point):
-        value, jacobian, contact, contact_jacobian = linearise(point)
+    def evaluate(point, entry_guess):
+        value, jacobian, contact, contact_jacobian, entry = linearise(point, entry_guess)
         direction = -small_linalg.solve(jacobian, value)
         next_contact = jax.tree.map(lambda c, j: c + j @ direction, contact, contact_jacobian)
-        return jnp.sum((value / scale) ** 2), direction, contact, next_contact
+        return jnp.sum((value / scale) ** 2), direction, contact, next_contact, entry
 
-    contact_zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(evaluate, guess)[2])
+    shapes = jax.eval_shape(evaluate, guess, None)
+    contact_zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes[2])
     zero = jnp.zeros((), dtype)
     start = _NewtonCarry(guess, jnp.asarray(jnp.inf, dtype), jnp.zeros_like(guess), contact_zeros, contact_zeros,
                          guess, contact_zeros, jnp.zeros((), jnp.int32), zero, jnp.zeros((), jnp.int32),
-                         jnp.zeros((), bool))
+                         jnp.zeros((), bool), jnp.full(shapes[4].shape, jnp.nan, dtype))
 
     def unfinished(carry):
         return (~carry.converged) & (carry.trips < NEWTON_TRIPS)
 
     def trip(carry):
         trial = carry.point + carry.length * carry.direction
-        merit, direction, contact, next_contact = evaluate(trial)
+        merit, direction, contact, next_contact, entry = evaluate(trial, carry.entry)
         accept = merit <= (1.0 - 2e-4 * carry.length) * carry.merit  # False for NaN
         # Rejected: the minimiser of the quadratic through g(0) = m, g'(0) = −2m (Newton direction) and g(λ), kept in
         # [0.01 λ, 0.5 λ] (Dennis & Schnabel, Numerical Methods for Unconstrained Optimization, §6.3.2).
@@ -748,6 +767,7 @@ def _newton(linearise, guess) -> _NewtonCarry:
             length=jnp.where(accept, jnp.ones((), dtype), shorter),
             trips=carry.trips + 1,
             converged=accept & jnp.all(jnp.abs(direction) <= tolerance),
+            entry=entry,
         )
 
     final = jax.lax.while_loop(unfinished, trip, start)
@@ -785,18 +805,20 @@ def _contact_at_jvp(primals, tangents):
     return solved, contact_dot
 
 
-def _linearise_step(params: RoverParams, frozen: _Frozen, fast, dt, point):
+def _linearise_step(params: RoverParams, frozen: _Frozen, fast, dt, point, entry_guess=None):
     """Backward-Euler residual r = z − z₀ − h f(z) at ``point`` z, its Jacobian I − h ∂f/∂z, the step contact and its
-    Jacobian (9 columns each). Each wheel's contact depends on z only through that wheel's (ω, V_x, V_y), affine in z,
+    Jacobian (9 columns each), and the wheels' entry angles (3, 2) [rad] (forward and reverse geometry), from which
+    ``entry_guess`` (3, 2) may start the next linearisation's entry-angle iterations (None: Bekker's guess).
+    Each wheel's contact depends on z only through that wheel's (ω, V_x, V_y), affine in z,
     so the wheel model is differentiated (forward mode) along 3 tangents per wheel and the chain rule assembles the
     rest: a third of the wheel-model tangents of a plain ``jacfwd`` of the residual, the same Jacobian."""
 
     def kinematics_of(z):
         return _wheel_kinematics(params, frozen, z)
 
-    def wheel_of(load, kinematics):
-        contact = _contact_vector(params, load, kinematics)
-        return contact, contact
+    def wheel_of(load, kinematics, guess):
+        contact, entry = _contact_vector(params, load, kinematics, guess)
+        return contact, (contact, entry)
 
     def rates_of(z, wheel_forces):
         rates = _fast_rates(params, frozen, z, wheel_forces)
@@ -804,7 +826,11 @@ def _linearise_step(params: RoverParams, frozen: _Frozen, fast, dt, point):
 
     kinematics = kinematics_of(point)
     kinematics_z = jax.jacfwd(kinematics_of)(point)  # (3, 3, 9)
-    wheel_k, wheel = jax.vmap(jax.jacfwd(wheel_of, argnums=1, has_aux=True))(frozen.loads, kinematics)  # (3, 6, 3)
+    wheel_jacobian = jax.jacfwd(wheel_of, argnums=1, has_aux=True)
+    guess_axis = None if entry_guess is None else 0
+    wheel_k, (wheel, entry) = jax.vmap(wheel_jacobian, in_axes=(0, 0, guess_axis))(
+        frozen.loads, kinematics, entry_guess
+    )  # (3, 6, 3)
     wheel_z = jnp.einsum("wok,wkz->woz", wheel_k, kinematics_z)  # (3, 6, 9)
     ((rate_z, rate_f), (torque_z, torque_f)), (rate, torque) = jax.jacfwd(
         rates_of, argnums=(0, 1), has_aux=True
@@ -819,7 +845,7 @@ def _linearise_step(params: RoverParams, frozen: _Frozen, fast, dt, point):
         jnp.transpose(forces_z, (1, 0, 2)).reshape(3 * NUM_WHEELS, FAST_STATES),
         wheel_z[:, 3], wheel_z[:, 4], wheel_z[:, 5], torque_jacobian,
     )
-    return value, jacobian, contact, contact_jacobian
+    return value, jacobian, contact, contact_jacobian, entry
 
 
 def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> tuple[RoverState, RoverOutput]:
