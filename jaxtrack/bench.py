@@ -64,6 +64,17 @@ vectorise (5.8, 7.3 and 10.9 cycles per element against 0.9 for exp); a per-whee
 was even evaluated once per node. :mod:`jaxtrack.fastmath` (Cody–Waite sin/cos with Cephes polynomials, pow as
 exp(y log x)) replaced them in :func:`jaxtrack.terramechanics.contact_forces` and ``exit_angle``: the rover loop ran
 1,943-2,194 forward steps/s against 1,219-1,311 (three runs each, same machine, same hour).
+Rover profile of 2026-12-18 (one device, batch 256, per-thunk trace, kernels grouped by the loops of their
+``op_name``): 54 % of the kernel time was in the entry-angle iterations (``terramechanics._safeguarded_newton``),
+which ran 10 trips per solve (the batch's slowest element reaching its fixed point) from Bekker's guess, three
+solves per plant sub-step (two or three Newton linearisations: 2.02 on average in ``pdw_task1``). Each element now
+stops after a Newton step of at most 4 ulps (6 trips), and each linearisation after a step's first starts the
+solves at the previous one's entry angles (2 trips): 1.67 loop pairs per solve instead of 5, the solves 36 % of
+the kernel time, the loop 1,972 → 3,021 steps/s at that batch. At batch 1024 on two devices, in alternating pairs:
+the per-element stop 2,716-3,056 → 3,939-4,002 steps/s, then the warm start → 4,377-4,385 (against 3,925-4,074).
+The NumPy twin does the same, and gained as much (the README's rover rows). What is left is the contact integrals with their
+three tangents per wheel and the implicit entry-angle tangent, (B, 3, 3, 2, 48) kernels that vectorise along the
+48 quadrature nodes.
 
 The crawler loop is the engine's :class:`jaxtrack.engine.ClosedLoop` of the tracked vehicle
 (:class:`jaxtrack.plants.tracked.TrackedVehicle` on loose sand, so that the crawlers slip), its sensors
