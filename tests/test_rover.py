@@ -258,8 +258,9 @@ def radau_reference(params, state, control, horizon):
     return solution.y[:, -1]
 
 
-def test_stepper_converges_to_radau_at_first_order():
-    # Climbing 10° on HIT-LSS1 while turning, steering against the rate limit, wheels off their commands.
+def climbing_turn():
+    """Climbing 10° on HIT-LSS1 while turning, steering against the rate limit, wheels off their commands:
+    (params, state, control) in float64."""
     params = rover.default_params("hit_lss1", 10.0, F64, steer_offset=0.03)
     state = rover.RoverState(
         pose=jnp.array([0.1, -0.2, 0.3]),
@@ -269,7 +270,11 @@ def test_stepper_converges_to_radau_at_first_order():
         steer_angle=jnp.asarray(-0.05),
         motor_integral=jnp.array([0.001, -0.002, 0.0]),
     )
-    control = rover.RoverControl(jnp.array([0.38, 0.41, 0.40]), jnp.asarray(0.1))
+    return params, state, rover.RoverControl(jnp.array([0.38, 0.41, 0.40]), jnp.asarray(0.1))
+
+
+def test_stepper_converges_to_radau_at_first_order():
+    params, state, control = climbing_turn()
     horizon = 0.25
     reference = radau_reference(params, state, control, horizon)
     errors = []
@@ -289,30 +294,19 @@ def test_stepper_converges_to_radau_at_first_order():
 def test_warm_started_entry_angles_change_only_where_the_solves_start(monkeypatch):
     """Each linearisation of a step's Newton solve starts the wheels' entry-angle solves at the previous one's angles
     (rover._newton). The same scenario as above with every solve started from Bekker's guess instead: the same
-    states after 200 steps to float64 rounding."""
-    params = rover.default_params("hit_lss1", 10.0, F64, steer_offset=0.03)
-    state = rover.RoverState(
-        pose=jnp.array([0.1, -0.2, 0.3]),
-        body_velocity=jnp.array([0.05, 0.003, 0.02]),
-        wheel_speed=jnp.array([0.40, 0.42, 0.36]),
-        wheel_angle=jnp.zeros(3),
-        steer_angle=jnp.asarray(-0.05),
-        motor_integral=jnp.array([0.001, -0.002, 0.0]),
-    )
-    control = rover.RoverControl(jnp.array([0.38, 0.41, 0.40]), jnp.asarray(0.1))
-
-    def run():
-        def body(_, carry):
-            return rover.step(params, carry, control, 1e-3)[0]
-
-        return np.asarray(rover.state_to_vector(jax.jit(lambda s: jax.lax.fori_loop(0, 200, body, s))(state)))
-
-    warm = run()
+    states after 100 steps of 2 ms to float64 rounding."""
+    params, state, control = climbing_turn()
+    warm = rover.state_to_vector(simulate_to(params, state, control, 2e-3, 100)[0])
     cold_linearise = rover._linearise_step
     monkeypatch.setattr(rover, "_linearise_step", lambda *args, entry_guess=None: cold_linearise(*args[:5]))
-    cold = run()
-    assert np.all(np.isfinite(warm))
-    np.testing.assert_allclose(warm, cold, rtol=1e-12, atol=1e-13)
+
+    def body(_, carry):
+        return rover.step(params, carry, control, 2e-3)[0]
+
+    # A jit of its own, traced with the patched linearisation (simulate_to's cache holds the warm-started one).
+    cold = rover.state_to_vector(jax.jit(lambda s: jax.lax.fori_loop(0, 100, body, s))(state))
+    assert np.all(np.isfinite(np.asarray(warm)))
+    np.testing.assert_allclose(np.asarray(warm), np.asarray(cold), rtol=1e-12, atol=1e-13)
 
 
 def test_float32_plant_is_finite_and_close_to_float64():

@@ -174,28 +174,31 @@ def test_float32_runs_finite_and_close_to_float64():
     assert grad32.dtype == jnp.float32 and np.isfinite(float(grad32))
 
 
-@pytest.mark.parametrize("name", sorted(tm.SOILS))
-def test_float32_entry_angle_is_the_float64_root_to_rounding(name):
+def test_float32_entry_angle_is_the_float64_root_to_rounding():
     """Each element stops after a Newton step of at most ENTRY_TOLERANCE_ULPS ulps (or at the iteration's fixed
-    point): in float32 the entry angle is still the float64 root to a few ulps over loads 20–160 N and slips
-    −0.6…0.9 (measured at most 2.8 ulps, heavy clay, the same as iterating to the fixed point), and an element's
-    result is the same bitwise whatever else is in the batch."""
+    point): in float32 the entry angle is still the float64 root to a few ulps for every soil preset over loads
+    20–160 N and slips −0.6…0.9 (measured at most 2.8 ulps, heavy clay, the same as iterating to the fixed point),
+    and an element's result is the same bitwise whatever else is in the batch."""
     rng = np.random.default_rng(7)
-    load, slip = rng.uniform(20.0, 160.0, 512), rng.uniform(-0.6, 0.9, 512)
+    names, per_soil = sorted(tm.SOILS), 256
+    index = np.repeat(np.arange(len(names)), per_soil)
+    load, slip = rng.uniform(20.0, 160.0, index.size), rng.uniform(-0.6, 0.9, index.size)
     roots = {}
     for dtype in (jnp.float32, jnp.float64):
-        soil = tm.soil(name, dtype)
+        soils = jax.tree_util.tree_map(lambda leaf: leaf[index], stack([tm.soil(name, dtype) for name in names]))
         wheel = tm.WheelParams(jnp.asarray(RADIUS, dtype), jnp.asarray(WIDTH, dtype))
-        solve = jax.jit(jax.vmap(lambda w, s, soil=soil, wheel=wheel: tm.entry_angle(soil, wheel, w, s)))
-        roots[dtype] = solve(jnp.asarray(load, dtype), jnp.asarray(slip, dtype))
+        solve = jax.jit(jax.vmap(lambda soil, w, s, wheel=wheel: tm.entry_angle(soil, wheel, w, s)))
+        roots[dtype] = solve(soils, jnp.asarray(load, dtype), jnp.asarray(slip, dtype))
         if dtype == jnp.float32:
-            # The second half of the batch replaced by other operating points: the first half is unchanged.
-            other = solve(jnp.asarray(np.r_[load[:256], load[256:][::-1] * 0.5], dtype),
-                          jnp.asarray(np.r_[slip[:256], -slip[256:]], dtype))
-            np.testing.assert_array_equal(np.asarray(other[:256]), np.asarray(roots[dtype][:256]))
+            # Every other element replaced by another operating point: the rest are unchanged, bitwise.
+            odd = np.arange(index.size) % 2 == 1
+            other = solve(soils, jnp.asarray(np.where(odd, 0.5 * load, load), dtype),
+                          jnp.asarray(np.where(odd, -slip, slip), dtype))
+            np.testing.assert_array_equal(np.asarray(other[::2]), np.asarray(roots[dtype][::2]))
     exact = np.asarray(roots[jnp.float64])
     carried = exact < 0.999 * tm.MAX_ENTRY_ANGLE  # loads the soil cannot carry return π/2 (validated elsewhere)
-    assert carried.sum() >= 128  # snow carries a third of these loads on this wheel, the other presets all
+    # Snow carries a third of these loads on this wheel, the other presets all of them.
+    assert all(carried[index == k].sum() >= per_soil // 4 for k in range(len(names)))
     error = np.abs(np.asarray(roots[jnp.float32], np.float64) - exact)[carried]
     assert np.all(error <= 4.0 * np.finfo(np.float32).eps * exact[carried])
 
@@ -204,9 +207,10 @@ def test_entry_angle_guess_moves_only_the_start():
     """A warm start (``guess``) reaches the same root and derivative as Bekker's start; a non-finite guess is
     Bekker's start, bitwise."""
     soil = tm.soil("hit_lss1", jnp.float64)
-    cold, cold_grad = jax.value_and_grad(tm.entry_angle, argnums=2)(soil, WHEEL, LOAD, 0.2)
+    value_and_grad = jax.jit(jax.value_and_grad(tm.entry_angle, argnums=2))
+    cold, cold_grad = value_and_grad(soil, WHEEL, LOAD, 0.2)
     for offset in (1e-4, -3e-2, 0.4):
-        warm, warm_grad = jax.value_and_grad(tm.entry_angle, argnums=2)(soil, WHEEL, LOAD, 0.2, cold * (1 + offset))
+        warm, warm_grad = value_and_grad(soil, WHEEL, LOAD, 0.2, cold * (1 + offset))
         np.testing.assert_allclose(float(warm), float(cold), rtol=1e-14)
         np.testing.assert_allclose(float(warm_grad), float(cold_grad), rtol=1e-12)
     assert float(tm.entry_angle(soil, WHEEL, LOAD, 0.2, jnp.nan)) == float(cold)
