@@ -36,9 +36,10 @@ The split at θ_m puts σ's kink on a region boundary. cos θ − cos θ₁ is e
 
 The entry angle θ₁ solves W = F_z(θ₁) (F_z increases with θ₁ at fixed s) by a bracketed, safeguarded Newton
 iteration on [0, π/2] with at most ``SOLVER_ITERATIONS`` trips (a ``lax.while_loop`` in which each element stops
-after a Newton step of a few ulps or at the iteration's fixed point; see ``_safeguarded_newton``), started from Bekker's closed-form
-static sinkage; it is wrapped in ``jax.lax.custom_root`` so derivatives come from the implicit function theorem,
-dθ₁/dp = −(∂F_z/∂p)/(∂F_z/∂θ₁), not from the iterations. When even θ₁ = π/2 (sinkage = r) cannot carry the load
+after a Newton step of a few ulps or at the iteration's fixed point; see ``_safeguarded_newton``), started from
+Bekker's closed-form static sinkage or from a given guess (a warm start, :func:`entry_angle`); it is wrapped in
+``jax.lax.custom_root`` so derivatives come from the implicit function theorem, dθ₁/dp = −(∂F_z/∂p)/(∂F_z/∂θ₁),
+not from the iterations. When even θ₁ = π/2 (sinkage = r) cannot carry the load
 the solver returns π/2 and ``WheelForces.vertical_residual`` is negative; :func:`validate_operating_point` rejects
 such inputs.
 
