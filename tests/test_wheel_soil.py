@@ -177,8 +177,9 @@ def test_float32_runs_finite_and_close_to_float64():
 def test_float32_entry_angle_is_the_float64_root_to_rounding():
     """Each element stops after a Newton step of at most ENTRY_TOLERANCE_ULPS ulps (or at the iteration's fixed
     point): in float32 the entry angle is still the float64 root to a few ulps for every soil preset over loads
-    20–160 N and slips −0.6…0.9 (measured at most 2.8 ulps, heavy clay, the same as iterating to the fixed point),
-    and an element's result is the same bitwise whatever else is in the batch."""
+    20–160 N and slips −0.6…0.9 (measured: at most 1.7 ulps here, heavy clay; 2.8 over 2048 points per preset with
+    b = 0.165 m, as for the old stop at the fixed point alone), and an element's result is the same bitwise
+    whatever else is in the batch."""
     rng = np.random.default_rng(7)
     names, per_soil = sorted(tm.SOILS), 256
     index = np.repeat(np.arange(len(names)), per_soil)
