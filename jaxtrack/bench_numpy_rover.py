@@ -458,8 +458,7 @@ def _entry_angle(c: PlantConstants, terms: _SlipTerms, load, guess=None):
     is finite and positive (a warm start), else from Bekker's static sinkage."""
     x = _bekker_entry_angle(c, terms, load)
     if guess is not None:
-        warm = np.isfinite(guess) & (guess > 0)
-        x = np.where(warm, np.minimum(np.where(warm, guess, 1.0), MAX_ENTRY_ANGLE), x).astype(x.dtype)
+        x = np.where(np.isfinite(guess) & (guess > 0), np.minimum(guess, MAX_ENTRY_ANGLE), x).astype(x.dtype)
     lower, upper = np.zeros_like(x), np.full_like(x, MAX_ENTRY_ANGLE)
     done = np.zeros(x.shape, bool)
     tolerance_factor = ENTRY_TOLERANCE_ULPS * np.finfo(x.dtype).eps

@@ -414,7 +414,7 @@ def _safeguarded_newton(residual, guess):
     the stop used alone before). Newton converges quadratically here, so the step before a 4-ulp step is already at
     rounding level: the result is as accurate as the fixed point's (``tests/test_wheel_soil.py``, against the
     float64 root), and from Bekker's guess a 4096-batch of rover operating points needs at most 6 trips instead of
-    10 (float32; 6 instead of 10 in float64). The loop runs while any element (under ``vmap``: any wheel of any
+    10, in float32 and in float64. The loop runs while any element (under ``vmap``: any wheel of any
     rollout) still moves; an element's result depends on its own iterates only, so it is the same in any batch."""
     one = jnp.ones_like(guess)
     tolerance_factor = ENTRY_TOLERANCE_ULPS * jnp.finfo(jnp.result_type(guess)).eps
@@ -474,8 +474,7 @@ def entry_angle(soil_params: SoilParams, wheel_params: WheelParams, load, slip, 
     start = _bekker_entry_angle(soil_params, wheel_params, load, slip)
     if guess is not None:
         guess = jnp.asarray(guess, dtype)
-        warm = jnp.isfinite(guess) & (guess > 0)
-        start = jnp.where(warm, jnp.minimum(jnp.where(warm, guess, 1.0), MAX_ENTRY_ANGLE), start)
+        start = jnp.where(jnp.isfinite(guess) & (guess > 0), jnp.minimum(guess, MAX_ENTRY_ANGLE), start)
     return jax.lax.custom_root(residual, jax.lax.stop_gradient(start), _safeguarded_newton, _scalar_tangent_solve)
 
 

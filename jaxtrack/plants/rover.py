@@ -807,11 +807,11 @@ def _contact_at_jvp(primals, tangents):
 
 def _linearise_step(params: RoverParams, frozen: _Frozen, fast, dt, point, entry_guess=None):
     """Backward-Euler residual r = z − z₀ − h f(z) at ``point`` z, its Jacobian I − h ∂f/∂z, the step contact and its
-    Jacobian (9 columns each), and the wheels' entry angles (3, 2) [rad] (forward and reverse geometry), from which
-    ``entry_guess`` (3, 2) may start the next linearisation's entry-angle iterations (None: Bekker's guess).
-    Each wheel's contact depends on z only through that wheel's (ω, V_x, V_y), affine in z,
-    so the wheel model is differentiated (forward mode) along 3 tangents per wheel and the chain rule assembles the
-    rest: a third of the wheel-model tangents of a plain ``jacfwd`` of the residual, the same Jacobian."""
+    Jacobian (9 columns each), and the wheels' entry angles (3, 2) [rad] (forward and reverse geometry), which the
+    next linearisation may pass back as ``entry_guess`` (3, 2) to start its entry-angle iterations there (None:
+    Bekker's guess). Each wheel's contact depends on z only through that wheel's (ω, V_x, V_y), affine in z, so the
+    wheel model is differentiated (forward mode) along 3 tangents per wheel and the chain rule assembles the rest:
+    a third of the wheel-model tangents of a plain ``jacfwd`` of the residual, the same Jacobian."""
 
     def kinematics_of(z):
         return _wheel_kinematics(params, frozen, z)
