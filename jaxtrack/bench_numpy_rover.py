@@ -17,13 +17,15 @@ One plant sub-step of length h (:func:`plant_step`, :func:`jaxtrack.plants.rover
 2. fast states z = (u, v, ω_z, ω_0..2, ξ_0..2): backward Euler z⁺ = z + h f(z⁺) by Newton's method from z⁺ = z
    (:func:`_newton`): each trip linearises at one trial point — the residual r = z − z₀ − h f(z), its exact
    Jacobian I − h ∂f/∂z and the step contact with its Jacobian (:func:`_linearise`) — and takes the correction
-   −(I − h ∂f/∂z)⁻¹ r; a trial is accepted when the merit Σ(r/tol)² fell by the Armijo factor (1 − 2e-4 λ), otherwise
-   λ shrinks to the minimiser of the interpolating quadratic, kept in [0.01 λ, 0.5 λ]; the solve stops once an
+   −(I − h ∂f/∂z)⁻¹ r; a trial is accepted when the merit Σ(r/tol)² fell by the Armijo factor (1 − 2e-4 λ) (the next
+   trial then at length min(``STEP_LENGTH_GROWTH`` λ, 1)), otherwise λ shrinks to the minimiser of the interpolating
+   quadratic, kept in [0.01 λ, 0.5 λ]; the solve stops once an
    accepted correction is within the tolerances (float32 scale × √(eps/eps_float32)) or after ``NEWTON_TRIPS``
    linearisations, and returns the last correction applied (converged), the linearly implicit Euler step (no trial
    but the first accepted) or the best point; the contact it reports is the one linearised to that point;
 3. pose with the new velocities at the mid-step heading, wheel angles with the new wheel speeds; outputs (wheel
-   forces, motor torques, slips, sinkages, loads, eq. (4)'s f_in and T_in, specific force).
+   forces, motor torques, slips, sinkages, loads, eq. (4)'s f_in and T_in, specific force, 1 where the Newton solve
+   did not converge).
 
 f(z): each wheel centre's velocity (V_x, V_y) in its wheel frame (plus −l₁ δ̇ along the PDW's y), the wheel–soil
 contact (:func:`wheel_contact`), Newton–Euler for the body, I_w ω̇ = τ − T per wheel with the saturated PI speed
@@ -68,7 +70,14 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from jaxtrack.plants.rover import _CORRECTION_TOLERANCE, FAST_STATES, NEWTON_TRIPS, SLIP_BOUNDS, SLIP_SOFT_BAND
+from jaxtrack.plants.rover import (
+    _CORRECTION_TOLERANCE,
+    FAST_STATES,
+    NEWTON_TRIPS,
+    SLIP_BOUNDS,
+    SLIP_SOFT_BAND,
+    STEP_LENGTH_GROWTH,
+)
 from jaxtrack.terramechanics import _GRADED_WEIGHTS, _GRADING, _MAX_STRESS_RATIO_BOUNDS, ENTRY_TOLERANCE_ULPS, \
     MAX_ENTRY_ANGLE, SOLVER_ITERATIONS
 
@@ -103,6 +112,7 @@ class RoverOutput(NamedTuple):
     internal_force: np.ndarray
     internal_torque: np.ndarray
     specific_force: np.ndarray
+    unconverged: np.ndarray
 
 
 class SensorState(NamedTuple):
@@ -826,7 +836,8 @@ def _newton(c: PlantConstants, linearise, guess):
             first_step=_pick(first, trial + direction, carry.first_step),
             first_contact=_pick_contact(first, next_contact, carry.first_contact),
             accepted=carry.accepted + accept.astype(np.int32),
-            length=np.where(accept, dtype.type(1.0), shorter),
+            length=np.where(accept, np.where(first, dtype.type(1.0), np.minimum(STEP_LENGTH_GROWTH * length, 1.0)),
+                            shorter),
             trips=carry.trips + 1,
             converged=accept & np.all(np.abs(direction) <= tolerance, axis=-1),
             entry=entry,
@@ -837,7 +848,7 @@ def _newton(c: PlantConstants, linearise, guess):
     converged, stuck = carry.converged, carry.accepted <= 1
     point = _pick(converged, carry.point + carry.direction, _pick(stuck, carry.first_step, carry.point))
     contact = _pick_contact(converged, carry.next_contact, _pick_contact(stuck, carry.first_contact, carry.contact))
-    return point, contact
+    return point, contact, converged
 
 
 def internal_force_torque(c, drawbar_pull, lateral_force, steer_angle):
@@ -870,7 +881,7 @@ def plant_step(c: PlantConstants, state: RoverState, control: Control, dt):
     frozen = _frozen(c, wheel_loads(c, heading, steer_mid), steer_mid, steer_rate, heading, control.wheel_speed)
     fast = _fast_vector(state)
     with np.errstate(all="ignore"):
-        new_fast, end = _newton(c, lambda point, guess: _linearise(c, frozen, fast, dt, point, guess), fast)
+        new_fast, end, converged = _newton(c, lambda point, guess: _linearise(c, frozen, fast, dt, point, guess), fast)
     velocity, wheel_speed, integral = new_fast[:, 0:3], new_fast[:, 3:6], new_fast[:, 6:9]
     mid_heading = heading + 0.5 * dt * velocity[:, 2]
     cos_h, sin_h = np.cos(mid_heading), np.sin(mid_heading)
@@ -886,7 +897,8 @@ def plant_step(c: PlantConstants, state: RoverState, control: Control, dt):
         [body_rate[:, 0] - velocity[:, 1] * velocity[:, 2], body_rate[:, 1] + velocity[:, 0] * velocity[:, 2]], axis=-1
     )
     output = RoverOutput(drawbar_pull, lateral_force, soil_torque, end.motor_torque, end.slip, end.slip_angle,
-                         end.sinkage, frozen.loads, internal_force, internal_torque, specific_force)
+                         end.sinkage, frozen.loads, internal_force, internal_torque, specific_force,
+                         np.where(converged, 0.0, 1.0).astype(new_fast.dtype))
     return new_state, output
 
 
@@ -908,7 +920,8 @@ def zero_output(c: PlantConstants, state: RoverState) -> RoverOutput:
         [rates[:, 0] - velocity[:, 1] * velocity[:, 2], rates[:, 1] + velocity[:, 0] * velocity[:, 2]], axis=-1
     )
     return RoverOutput(contact[..., 0], contact[..., 1], contact[..., 2], torque, contact[..., 3], contact[..., 4],
-                       contact[..., 5], frozen.loads, internal_force, internal_torque, specific_force)
+                       contact[..., 5], frozen.loads, internal_force, internal_torque, specific_force,
+                       np.zeros_like(internal_force))
 
 
 def plant_state(initial_state, batch: int, dtype) -> RoverState:

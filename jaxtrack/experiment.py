@@ -427,6 +427,9 @@ def run(cfg: config_lib.Config, out_dir: str | Path, *, figures: bool | None = N
     for name in names:
         if runs[name]["diverged"]:
             log(f"warning: variant {name!r} diverged (non-finite or runaway state); its metrics are null")
+        elif (runs[name].get("unconverged_substeps") or 0.0) > 0.0:
+            log(f"warning: variant {name!r}: {100.0 * runs[name]['unconverged_substeps']:.2g} % of the plant sub-steps "
+                "did not converge (their states are the Newton solve's best points; metrics carry that error)")
     if kind == "pdw":
         log(summary_table({name: {k: m[k] for k in experiment_pdw.SUMMARY_METRICS} for name, m in runs.items()}))
         for vfc_name, pair in comparison["reductions"].items():

@@ -43,6 +43,9 @@ named ``*_whole_run``; forces in N, torques in N m, speeds in m/s, rates in rad/
   the mean forward speed of the body (the paper's measured v_r); ``mean_speed``: v_r.
 * ``angular_velocity_error``: RMS of the body yaw rate minus the commanded ω_b (Task 3's e_ω; on straight tasks the
   yaw drift); ``yaw_rate_mean``: the mean yaw rate.
+* ``unconverged_substeps``: the fraction of the run's plant sub-steps whose backward-Euler Newton solve stopped at
+  its trip limit without converging (:attr:`jaxtrack.plants.rover.RoverOutput.unconverged`; the step is then the
+  solve's best point, not the implicit step). Should be 0; where it is not, the other metrics carry that error.
 * ``diverged``: non-finite or runaway state (:func:`diverged`, with speed and yaw-rate limits scaled to this rover);
   all other metrics are then null.
 
@@ -74,9 +77,10 @@ ADRC_PRESETS = {
     "paper": dict(eso_gains="paper", eso_bandwidth=None, nlsef_form="as_printed", order=2, nlsef_gains="paper"),
 }
 METRICS = ("f_in", "T_in", "f_in_whole_run", "T_in_whole_run", "f_in_measured", "T_in_measured", "drawbar_pull",
-           "lateral_force", "slip", "body_slip", "mean_speed", "angular_velocity_error", "yaw_rate_mean")
+           "lateral_force", "slip", "body_slip", "mean_speed", "angular_velocity_error", "yaw_rate_mean",
+           "unconverged_substeps")
 SUMMARY_METRICS = ("f_in", "T_in", "f_in_whole_run", "T_in_whole_run", "slip", "body_slip", "mean_speed",
-                   "angular_velocity_error", "diverged")
+                   "angular_velocity_error", "unconverged_substeps", "diverged")
 
 # Parameter-error prefixes of the library (rover, ikc, vfc validators) → config keys.
 _RENAMES = (
@@ -243,6 +247,7 @@ def variant_metrics(records, index: int, resolved: dict, is_diverged: bool) -> d
         "mean_speed": mean_speed,
         "angular_velocity_error": float(np.sqrt(np.mean((velocity[:, 2] - reference[:, 1]) ** 2))),
         "yaw_rate_mean": float(np.mean(velocity[:, 2])),
+        "unconverged_substeps": float(np.mean(np.asarray(output.unconverged[index], np.float64))),
         "diverged": False,
     }
 

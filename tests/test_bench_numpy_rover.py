@@ -104,6 +104,7 @@ def test_numpy_rover_loop_is_the_jax_loop():
     # A difference quotient of the velocities over one sub-step: their bound over h.
     h = loop.control_period / loop.substeps
     np.testing.assert_allclose(np_output.specific_force, output.specific_force, rtol=0, atol=1e-12 / h)
+    np.testing.assert_array_equal(np_output.unconverged, output.unconverged)
     for loop_name in ("drawbar_pull", "lateral_force"):
         # TD, ESO, fal sum and NLSEF output in units of N (and N/s); the TD has settled at the zero reference.
         for got, want in zip(getattr(np_final.controller, loop_name), getattr(final.controller, loop_name)):

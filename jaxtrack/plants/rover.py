@@ -101,12 +101,14 @@ Coulomb friction. One step of length h is
    linearly implicit Euler step z + h (I − h ∂f/∂z)⁻¹ f(z) used before. The exact Jacobian comes from forward mode,
    3 tangents per wheel through the wheel model (its entry-angle solve differentiated implicitly) and the chain rule
    for the rest (:func:`_linearise_step`). A backtracking line search on ½‖r/tol‖² (Armijo, quadratic
-   interpolation; Dennis & Schnabel 1983, §6.3) globalises it; it stops when an accepted correction is below the
-   tolerances (``_CORRECTION_TOLERANCE``, float32 scale; float64 × 4e-5), at most ``NEWTON_TRIPS`` = 8 linearisations
-   (a ``lax.while_loop``; typically 1–3 in the experiments). Not converged, it returns its best point, or the
-   linearly implicit step if no correction was accepted. For a dissipative (monotone) friction law backward Euler
-   has one solution, without the overshoot of a single linearisation on a saturating law (the chattering at rest);
-   it is L-stable and first order;
+   interpolation; Dennis & Schnabel 1983, §6.3; after a damped step the next trial length grows by 4 instead of
+   returning to 1) globalises it; it stops when an accepted correction is below the tolerances
+   (``_CORRECTION_TOLERANCE``, float32 scale; float64 × 4e-5), at most ``NEWTON_TRIPS`` = 32 linearisations (a
+   ``lax.while_loop``; typically 2–3 in the experiments, up to ~12 where a stalled rover's wheels spin). Not
+   converged, it returns its best point, or the linearly implicit step if no correction was accepted, and says so
+   in ``RoverOutput.unconverged`` (the experiments' metric ``unconverged_substeps``). For a dissipative (monotone)
+   friction law backward Euler has one solution, without the overshoot of a single linearisation on a saturating
+   law (the chattering at rest); it is L-stable and first order;
 3. pose with the new velocities at the mid-step heading, wheel angles with the new wheel speeds.
 
 The step is differentiable: ``jax.lax.custom_root`` gives z⁺ the implicit-function derivative
@@ -244,6 +246,9 @@ class RoverOutput(NamedTuple):
         [rad] β_i; sinkage: (3,) [m]; load: (3,) [N] W_i.
       internal_force: () [N] f_in of eq. (4) at the PDW; internal_torque: () [N m] T_in of eq. (4).
       specific_force: (2,) [m/s²] (u̇ − v ω_z, v̇ + u ω_z), body-frame acceleration of C.
+      unconverged: () [-] 1 where the step's Newton solve stopped at ``NEWTON_TRIPS`` without converging (the step is
+        then its best point, :func:`_newton`), else 0; the engine's per-tick mean over the sub-steps makes it the
+        fraction of the tick's sub-steps. 0 in :func:`contact_output`.
     """
 
     drawbar_pull: jax.Array
@@ -257,6 +262,7 @@ class RoverOutput(NamedTuple):
     internal_force: jax.Array
     internal_torque: jax.Array
     specific_force: jax.Array
+    unconverged: jax.Array
 
 
 # Ranges checked by validate_params (SI; concrete values, outside jit).
@@ -671,7 +677,8 @@ def state_derivative(params: RoverParams, state: RoverState, control: RoverContr
 # hundred ulps of the forces' rounding, far below the step's own error); float64 uses them times √(eps64/eps32)
 # ≈ 4.3e-5. The line search weights the residual by the float32 values.
 _CORRECTION_TOLERANCE = np.array([1e-6, 1e-6, 1e-5, 1e-5, 1e-5, 1e-5, 1e-7, 1e-7, 1e-7])
-NEWTON_TRIPS = 8  # the most residual-and-Jacobian evaluations of one step's Newton solve
+NEWTON_TRIPS = 32  # the most residual-and-Jacobian evaluations of one step's Newton solve
+STEP_LENGTH_GROWTH = 4.0  # after an accepted trial of length λ < 1 the next trial has length min(4 λ, 1)
 
 
 class _StepContact(NamedTuple):
@@ -711,12 +718,25 @@ def _newton(linearise, guess) -> _NewtonCarry:
 
     Each trip linearises at one trial point and takes the Newton correction there; trip 0 evaluates ``guess`` (the
     previous state), so the first correction is the linearly implicit Euler step. A trial is accepted if the weighted
-    merit ½‖r/tol‖² fell by the Armijo factor (1 − 2·10⁻⁴ λ); the next trial is then the full correction from it,
-    otherwise λ shrinks to the minimiser of the interpolating quadratic, kept in [0.01 λ, 0.5 λ]. The loop (a
+    merit ½‖r/tol‖² fell by the Armijo factor (1 − 2·10⁻⁴ λ); the next trial is then the correction from it at length
+    min(4 λ, 1) (``STEP_LENGTH_GROWTH``; the full correction after a full step), otherwise λ shrinks to the minimiser
+    of the interpolating quadratic, kept in [0.01 λ, 0.5 λ]. The loop (a
     ``lax.while_loop``: ``custom_root`` differentiates the root, not the iterations) stops once an accepted point's
     correction is within the tolerances — the returned point and contact then include that last correction
     (linearised contact; the error is quadratic in the correction) — or after ``NEWTON_TRIPS`` trips, returning the
-    best accepted point, or the linearly implicit step if no correction was accepted (rather than standing still).
+    best accepted point, or the linearly implicit step if no correction was accepted (rather than standing still),
+    and ``converged`` False (reported per sub-step as :attr:`RoverOutput.unconverged`).
+
+    Why the step length grows from the last accepted one instead of returning to 1 (2026-12-18): where the rover
+    stalls within the travel-direction blend (V_x ≈ v_s, front wheels spinning, e.g. lunar_nominal at 10°), the
+    full correction overshoots by an order of magnitude in the merit at every trip. Restarting each trip at λ = 1
+    spent every other trip on a rejected full step: such sub-steps needed up to 32 linearisations (24 rollouts of
+    the bundled sweep's soils × slopes, 6 s, float32), and the limit of 8 then in force left up to 17 % of a
+    stalled rollout's sub-steps unconverged, its best point off by ~10⁻⁴ m/s in u and ~3·10⁻³ rad/s in ω; over a
+    20 s run of ``pdw_task1`` on lunar_nominal at 10° VFC's mean |f_in| came out 2.14 N instead of the converged
+    0.67 N (the same at limits 32 and 128). With the growth by 4 the same rollouts need at most 12 and the
+    soils × slopes batch 4.2 linearisations per sub-step instead of 5.0 (growth by 2: at most 10, 4.4; by 3:
+    11, 4.2); a sub-step that converges with full steps is unchanged.
 
     Each linearisation after the first starts the wheels' entry-angle iterations from the entry angles of the one
     before (a warm start: the trial points of one step are close, so 2 trips instead of 6 from Bekker's guess); the
@@ -755,6 +775,7 @@ def _newton(linearise, guess) -> _NewtonCarry:
             return jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)
 
         first = carry.trips == 0
+        grown = jnp.where(first, 1.0, jnp.minimum(STEP_LENGTH_GROWTH * carry.length, 1.0))
         return _NewtonCarry(
             point=pick(trial, carry.point),
             merit=pick(merit, carry.merit),
@@ -764,7 +785,7 @@ def _newton(linearise, guess) -> _NewtonCarry:
             first_step=jnp.where(first, trial + direction, carry.first_step),
             first_contact=jax.tree.map(lambda a, b: jnp.where(first, a, b), next_contact, carry.first_contact),
             accepted=carry.accepted + accept.astype(jnp.int32),
-            length=jnp.where(accept, jnp.ones((), dtype), shorter),
+            length=jnp.where(accept, grown, shorter),
             trips=carry.trips + 1,
             converged=accept & jnp.all(jnp.abs(direction) <= tolerance),
             entry=entry,
@@ -848,6 +869,19 @@ def _linearise_step(params: RoverParams, frozen: _Frozen, fast, dt, point, entry
     return value, jacobian, contact, contact_jacobian, entry
 
 
+def _steering_and_frozen(params: RoverParams, state: RoverState, control: RoverControl, dt):
+    """Step item 1 (module docstring, Integrator): the steering angle δ⁺ at the step's end and what the step holds
+    constant (:class:`_Frozen`: loads and geometry at δ_mid, the average steering rate, the heading, the commands)."""
+    target = _steer_target(params, control)
+    decay = jnp.exp(-dt / params.steer_time_constant)
+    reach = params.steer_rate_limit * dt
+    steer = state.steer_angle + jnp.clip((target - state.steer_angle) * (1.0 - decay), -reach, reach)
+    steer_rate = (steer - state.steer_angle) / dt
+    steer_mid = 0.5 * (state.steer_angle + steer)
+    heading = state.pose[2]
+    return steer, _Frozen(wheel_loads(params, heading, steer_mid), steer_mid, steer_rate, heading, control.wheel_speed)
+
+
 def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> tuple[RoverState, RoverOutput]:
     """Advance one rover by one sub-step ``dt`` [s] under zero-order-hold commands (module docstring, Integrator).
 
@@ -859,15 +893,8 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
     """
     dtype = state.pose.dtype
     dt = jnp.asarray(dt, dtype)
-    target = _steer_target(params, control)
-    decay = jnp.exp(-dt / params.steer_time_constant)
-    reach = params.steer_rate_limit * dt
-    steer = state.steer_angle + jnp.clip((target - state.steer_angle) * (1.0 - decay), -reach, reach)
-    steer_rate = (steer - state.steer_angle) / dt
-    steer_mid = 0.5 * (state.steer_angle + steer)
-    heading = state.pose[2]
-    frozen = _Frozen(wheel_loads(params, heading, steer_mid), steer_mid, steer_rate, heading, control.wheel_speed)
-
+    steer, frozen = _steering_and_frozen(params, state, control, dt)
+    steer_mid, heading = frozen.steer_angle, frozen.heading
     fast = _fast_vector(state)
 
     def residual(new_fast):
@@ -875,9 +902,9 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
 
     def solve(_, guess):
         final = _newton(functools.partial(_linearise_step, params, frozen, fast, dt), guess)
-        return final.point, final.contact
+        return final.point, (final.contact, final.converged)
 
-    new_fast, solved = jax.lax.custom_root(residual, fast, solve, _dense_tangent_solve, has_aux=True)
+    new_fast, (solved, converged) = jax.lax.custom_root(residual, fast, solve, _dense_tangent_solve, has_aux=True)
     end = _contact_at(params, frozen, new_fast, solved)
 
     velocity, wheel_speed, integral = new_fast[0:3], new_fast[3:6], new_fast[6:9]
@@ -906,6 +933,7 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
         internal_force=internal_force,
         internal_torque=internal_torque,
         specific_force=specific_force,
+        unconverged=jnp.where(converged, 0.0, 1.0).astype(dtype),
     )
     return new_state, output
 
@@ -928,7 +956,7 @@ def contact_output(params: RoverParams, state: RoverState, control: RoverControl
     specific_force = jnp.stack([rate[0] - velocity[1] * velocity[2], rate[1] + velocity[0] * velocity[2]])
     return RoverOutput(
         contact.drawbar_pull, contact.lateral_force, contact.soil_torque, torque, contact.slip, contact.slip_angle,
-        contact.sinkage, frozen.loads, internal_force, internal_torque, specific_force,
+        contact.sinkage, frozen.loads, internal_force, internal_torque, specific_force, jnp.zeros((), dtype),
     )
 
 
