@@ -730,13 +730,14 @@ def _newton(linearise, guess) -> _NewtonCarry:
     Why the step length grows from the last accepted one instead of returning to 1 (2026-12-18): where the rover
     stalls within the travel-direction blend (V_x ≈ v_s, front wheels spinning, e.g. lunar_nominal at 10°), the
     full correction overshoots by an order of magnitude in the merit at every trip. Restarting each trip at λ = 1
-    spent every other trip on a rejected full step: such sub-steps needed up to 32 linearisations (24 rollouts of
-    the bundled sweep's soils × slopes, 6 s, float32), and the limit of 8 then in force left up to 17 % of a
-    stalled rollout's sub-steps unconverged, its best point off by ~10⁻⁴ m/s in u and ~3·10⁻³ rad/s in ω; over a
+    spent every other trip on a rejected full step: such sub-steps needed up to 32 linearisations (one batch of 24
+    rollouts of ``pdw_task1``/VFC over the bundled sweep's six soils × slopes −5, 0, 5, 10°, 6 s, float32: 32 on
+    lunar_nominal at 10°, 16 on dry_sand at 10°), and the limit of 8 then in force left 41 % of the lunar rollout's
+    sub-steps unconverged (dry_sand 2.4 %), a best point off by ~10⁻⁴ m/s in u and ~3·10⁻³ rad/s in ω; over a
     20 s run of ``pdw_task1`` on lunar_nominal at 10° VFC's mean |f_in| came out 2.14 N instead of the converged
-    0.67 N (the same at limits 32 and 128). With the growth by 4 the same rollouts need at most 12 and the
-    soils × slopes batch 4.2 linearisations per sub-step instead of 5.0 (growth by 2: at most 10, 4.4; by 3:
-    11, 4.2); a sub-step that converges with full steps is unchanged.
+    0.67 N (the same at limits 32 and 128). With the growth by 4 the same rollouts need at most 12 and 11, and the
+    batch 4.2 linearisations per sub-step (the batch's slowest lane) instead of 5.0 at a limit of 128 (growth by 2:
+    at most 10, 4.4; by 3: 11, 4.2); a sub-step that converges with full steps is unchanged.
 
     Each linearisation after the first starts the wheels' entry-angle iterations from the entry angles of the one
     before (a warm start: the trial points of one step are close, so 2 trips instead of 6 from Bekker's guess); the
