@@ -903,9 +903,10 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
 
     def solve(_, guess):
         final = _newton(functools.partial(_linearise_step, params, frozen, fast, dt), guess)
-        return final.point, (final.contact, final.converged)
+        # The flag as a float: custom_root gives its aux a zero tangent of the aux's own dtype (bool breaks jvp).
+        return final.point, (final.contact, jnp.where(final.converged, 0.0, 1.0).astype(dtype))
 
-    new_fast, (solved, converged) = jax.lax.custom_root(residual, fast, solve, _dense_tangent_solve, has_aux=True)
+    new_fast, (solved, unconverged) = jax.lax.custom_root(residual, fast, solve, _dense_tangent_solve, has_aux=True)
     end = _contact_at(params, frozen, new_fast, solved)
 
     velocity, wheel_speed, integral = new_fast[0:3], new_fast[3:6], new_fast[6:9]
@@ -934,7 +935,7 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
         internal_force=internal_force,
         internal_torque=internal_torque,
         specific_force=specific_force,
-        unconverged=jnp.where(converged, 0.0, 1.0).astype(dtype),
+        unconverged=jax.lax.stop_gradient(unconverged),
     )
     return new_state, output
 
