@@ -309,45 +309,45 @@ def test_warm_started_entry_angles_change_only_where_the_solves_start(monkeypatc
     np.testing.assert_allclose(np.asarray(warm), np.asarray(cold), rtol=1e-12, atol=1e-13)
 
 
-def stalled_climb(dtype=F64):
+def stalled_climb():
     """A tick of pdw_task1's VFC on lunar_nominal at 10° (float32 run, seed 0): the front wheels spin at s ≈ 0.8 and
     0.4, the body is stalled inside the travel-direction blend (V_x = 1.8 mm/s ≈ v_s), the commands have just
-    changed. (params, state, control)."""
-    params = rover.default_params("lunar_nominal", 10.0, dtype, steer_offset=0.05)
+    changed. (params, state, control) in float64, built like :func:`climbing_turn` (so ``simulate_to`` is not
+    compiled again)."""
+    params = rover.default_params("lunar_nominal", 10.0, F64, steer_offset=0.05)
     state = rover.RoverState(
-        pose=jnp.array([0.003112396, 6.9609443e-05, -0.00093468849], dtype),
-        body_velocity=jnp.array([0.0018261131, 0.00032664303, -0.0039871586], dtype),
-        wheel_speed=jnp.array([0.40020272, 0.38073763, 0.006959714], dtype),
-        wheel_angle=jnp.array([0.21955673, 0.21923545, 0.090371266], dtype),
-        steer_angle=jnp.asarray(0.061922912, dtype),
-        motor_integral=jnp.array([0.0043718405, 0.004693069, -0.000544207], dtype),
+        pose=jnp.array([0.003112396, 6.9609443e-05, -0.00093468849]),
+        body_velocity=jnp.array([0.0018261131, 0.00032664303, -0.0039871586]),
+        wheel_speed=jnp.array([0.40020272, 0.38073763, 0.006959714]),
+        wheel_angle=jnp.array([0.21955673, 0.21923545, 0.090371266]),
+        steer_angle=jnp.asarray(0.061922912),
+        motor_integral=jnp.array([0.0043718405, 0.004693069, -0.000544207]),
     )
-    control = rover.RoverControl(
-        jnp.array([0.39285713, 0.39285713, -0.0030738115], dtype), jnp.asarray(0.0050658993, dtype)
-    )
+    control = rover.RoverControl(jnp.array([0.39285713, 0.39285713, -0.0030738115]), jnp.asarray(0.0050658993))
     return params, state, control
 
 
 def test_stalled_step_converges_to_the_backward_euler_root():
     """rover._newton where the full Newton correction overshoots (the stalled climb above: the merit rises tenfold at
     every full step). The 5 ms step converges (``unconverged`` 0) and its fast states are the root of
-    r(z) = z − z₀ − h f(z) that SciPy's MINPACK hybrd finds from z₀ (float64, to 1e-9). Before 2026-12-18 (the
+    r(z) = z − z₀ − h f(z) that SciPy's MINPACK hybrd finds from z₀ (float64, to 1e-9; hybrd's Jacobian is its
+    own forward differences, so nothing of rover._newton is shared but the residual). Before 2026-12-18 (the
     trial length reset to 1 after every accepted trial, at most 8 linearisations) this step stopped unconverged at
     u = 1.824e-3 m/s instead of 1.983e-3."""
     import scipy.optimize
 
     params, state, control = stalled_climb()
     dt = 5e-3
-    new, output = jax.jit(rover.step, static_argnums=3)(params, state, control, dt)
+    new, output = simulate_to(params, state, control, dt, 1)
     _, frozen = rover._steering_and_frozen(params, state, control, jnp.asarray(dt))
     start = rover._fast_vector(state)
 
     def residual(z):
         return z - start - dt * rover._fast_rhs(params, frozen, z)[0]
 
-    value, jacobian = jax.jit(residual), jax.jit(jax.jacfwd(residual))
-    root = scipy.optimize.root(lambda z: np.asarray(value(jnp.asarray(z))), np.asarray(start),
-                               jac=lambda z: np.asarray(jacobian(jnp.asarray(z))), method="hybr", tol=1e-14)
+    value = jax.jit(residual)
+    root = scipy.optimize.root(lambda z: np.asarray(value(jnp.asarray(z))), np.asarray(start), method="hybr",
+                               tol=1e-14)  # MINPACK hybrd, its Jacobian by its own forward differences
     assert root.success, root.message
     assert float(output.unconverged) == 0.0
     np.testing.assert_allclose(np.asarray(rover._fast_vector(new)), root.x, rtol=0, atol=1e-9)
