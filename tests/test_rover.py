@@ -32,14 +32,20 @@ PLANT_DT = 0.002  # [s]
 
 
 @jax.jit
-def simulate_to(params, state, control, dt, num_steps):
-    """``num_steps`` (traced: one compilation for every length and step size) plant steps of ``dt`` under a constant
-    control; returns the final state and the last step's output."""
-
+def _simulate_to(params, state, control, dt, num_steps):
     def body(_, carry):
         return rover.step(params, carry[0], control, dt)
 
     return jax.lax.fori_loop(0, num_steps, body, (state, rover.zero_output(params, state)))
+
+
+def simulate_to(params, state, control, dt, num_steps):
+    """``num_steps`` (traced: one compilation for every length and step size) plant steps of ``dt`` under a constant
+    control; returns the final state and the last step's output. Every argument is made a strongly typed array of
+    the state's dtype first, so that a weakly typed scalar (``jnp.asarray(0.1)``) does not compile it again."""
+    dtype = state.pose.dtype
+    params, state, control = jax.tree.map(lambda x: jnp.asarray(x, dtype), (params, state, control))
+    return _simulate_to(params, state, control, jnp.asarray(dt, dtype), jnp.asarray(num_steps, jnp.int32))
 
 
 def constant_speed_control(speed, dtype=F64):
@@ -312,8 +318,7 @@ def test_warm_started_entry_angles_change_only_where_the_solves_start(monkeypatc
 def stalled_climb():
     """A tick of pdw_task1's VFC on lunar_nominal at 10° (float32 run, seed 0): the front wheels spin at s ≈ 0.8 and
     0.4, the body is stalled inside the travel-direction blend (V_x = 1.8 mm/s ≈ v_s), the commands have just
-    changed. (params, state, control) in float64, built like :func:`climbing_turn` (so ``simulate_to`` is not
-    compiled again)."""
+    changed. (params, state, control) in float64."""
     params = rover.default_params("lunar_nominal", 10.0, F64, steer_offset=0.05)
     state = rover.RoverState(
         pose=jnp.array([0.003112396, 6.9609443e-05, -0.00093468849]),
