@@ -475,23 +475,30 @@ def stack(trees):
 
 @pytest.fixture(scope="module")
 def closed_loops():
-    """IKC and VFC on the four scenarios, one batched rollout each; per-scenario metrics over WINDOW."""
-    plants = stack([rover.default_params(name, slope, F64, steer_offset=STEER_OFFSET) for name, slope in SCENARIOS])
+    """IKC and VFC on the four scenarios, one batched rollout of both (the switched controller of the bundled
+    experiments, one compile); per-scenario metrics over WINDOW."""
+    from jaxtrack.controllers import pdw_switch
+
+    count = len(SCENARIOS)
+    plants = stack([rover.default_params(name, slope, F64, steer_offset=STEER_OFFSET) for name, slope in SCENARIOS] * 2)
     start = rover.rest_state(dtype=F64)._replace(steer_angle=jnp.asarray(STEER_OFFSET, F64))
-    states = stack([start] * len(SCENARIOS))
-    keys = jax.random.split(jax.random.PRNGKey(0), len(SCENARIOS))
+    states = stack([start] * (2 * count))
+    keys = jnp.tile(jax.random.split(jax.random.PRNGKey(0), count), (2, 1))  # the same noise draws for both methods
+    vfc_params = pdw.vfc_default_params(F64)
+    ikc_params = pdw.ikc_default_params(F64)  # the IKC rollouts run on VFC's command parameters: the same
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(vfc_params.command), jax.tree.leaves(ikc_params)))
+    switched = pdw_switch.SwitchedParams(vfc_params, jnp.asarray([0.0] * count + [1.0] * count, F64))  # IKC, VFC
+    # 2 plant sub-steps of 5 ms (the stepper is L-stable; 5 sub-steps change these means by < 2 %).
+    loop = engine.ClosedLoop(rover.RoverVehicle(), rover.RoverSensors(), pdw_switch.SwitchedPDWController(),
+                             pdw.CONTROL_PERIOD, 2)
+    loop_params = engine.LoopParams(plants, rover.sensor_default_params(F64), switched)
+    _, both = engine.batch_rollout_jit(
+        loop, loop_params, states, keys, round(HORIZON / pdw.CONTROL_PERIOD),
+        params_axes=engine.LoopParams(0, None, pdw_switch.SwitchedParams(None, 0)), state_axes=0,
+    )
     results = {}
-    for name, controller, params in (
-        ("ikc", pdw.IKCController(), pdw.ikc_default_params(F64)),
-        ("vfc", pdw.VFCController(), pdw.vfc_default_params(F64)),
-    ):
-        # 2 plant sub-steps of 5 ms (the stepper is L-stable; 5 sub-steps change these means by < 2 %).
-        loop = engine.ClosedLoop(rover.RoverVehicle(), rover.RoverSensors(), controller, pdw.CONTROL_PERIOD, 2)
-        loop_params = engine.LoopParams(plants, rover.sensor_default_params(F64), params)
-        _, record = engine.batch_rollout_jit(
-            loop, loop_params, states, keys, round(HORIZON / pdw.CONTROL_PERIOD),
-            params_axes=engine.LoopParams(0, None, None), state_axes=0,
-        )
+    for name, rows in (("ikc", slice(0, count)), ("vfc", slice(count, 2 * count))):
+        record = jax.tree.map(lambda leaf, rows=rows: leaf[rows], both)
         output = record.output
         results[name] = dict(
             record=record,

@@ -137,7 +137,9 @@ def test_reverse_and_forward_mode_agree(setup):
 def test_batches_split_over_the_devices_give_the_same_objective_and_gradient(setup):
     # optimiser.devices = "all": each device runs its share of the batch; float64 value and gradient agree with
     # the one-device batch in reverse mode, forward mode and per-rollout (drop_rollouts) mode (the gains are shared
-    # by the devices: their cotangent must be summed over them).
+    # by the devices: their cotangent must be summed over them). Every rollout here is finite, so per-rollout mode
+    # is held to the one-device reverse-mode batch gradient (the two agree then: the dropping test below), which
+    # this module has compiled already.
     import dataclasses
 
     assert setup.problem.batch % jax.local_device_count() == 0
@@ -145,8 +147,8 @@ def test_batches_split_over_the_devices_give_the_same_objective_and_gradient(set
     raw = setup.problem.parameterisation.initial_raw(setup.built.params, jnp.float64)
     args = (raw, setup.built.params, setup.built.initial_state, key)
     for changes in ({}, {"mode": "forward"}, {"nonfinite": "drop_rollouts"}):
-        one = dataclasses.replace(setup.problem, **changes)
-        split = dataclasses.replace(one, devices="all")
+        one = dataclasses.replace(setup.problem, **{k: v for k, v in changes.items() if k != "nonfinite"})
+        split = dataclasses.replace(setup.problem, **changes, devices="all")
         value, gradient = tuning.objective_value_and_gradient(one, *args)
         value_split, gradient_split = tuning.objective_value_and_gradient(split, *args)
         assert float(value_split) == pytest.approx(float(value), rel=1e-12), changes
