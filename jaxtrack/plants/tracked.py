@@ -518,14 +518,15 @@ def _newton(problems, starts, scale):
     inside the band without crossing it (8 of the 65,536 spinning-up problems of the test, in JAX's rounding); it
     stops at the iteration limit, within the band. Measured over the bundled circle sweep's ground range (an 8 × 8
     grid of μ ∈ [0.3, 0.9] and K ∈ [0.005, 0.03] m, 20 s circle rollouts in float32, 2026-12-18): 20 of 5.1 M
-    crawler solves reached the limit, all at μ = 0.386 on a crawler turning slowly backwards under braking torque,
-    every one within 2.4e-7 m/s of the float64 root of its float32 inputs (Newton in float64 from the returned
-    speed). That is why this solve reports no ``unconverged`` flag like the rover's
-    (:func:`jaxtrack.plants.rover._newton`): it would flag rounding. Tests that catch creep were measured and not kept: |r| ≤ ulps·M
-    per iteration, or the step tolerance raised to ulps·M/r' (2.0 trips on the circle loop), make XLA:CPU
-    re-evaluate the residual in the fusions that carry the stop flag (the crawler loop 13–24 % slower); a stall
-    test (a step inside the band that did not halve) saved 0.05 trips but cost a carried step and up to 8 % of the
-    crawler loop's speed.
+    crawler solves reached the limit, all at μ = 0.386 on the crawler running backwards (roots −0.06 to −0.01 m/s,
+    negative torque) while the other one alternately grips and spins (the circle asks for more force than that
+    ground gives), every one within 2.7e-7 m/s of the float64 root of its float32 inputs (Newton in float64 from
+    the returned speed). That is why this solve reports no ``unconverged`` flag like the rover's
+    (:func:`jaxtrack.plants.rover._newton`): it would flag rounding. Tests that catch creep were measured and not
+    kept: |r| ≤ ulps·M per iteration, or the step tolerance raised to ulps·M/r' (2.0 trips on the circle loop), make
+    XLA:CPU re-evaluate the residual in the fusions that carry the stop flag (the crawler loop 13–24 % slower); a
+    stall test (a step inside the band that did not halve) saved 0.05 trips but cost a carried step and up to 8 % of
+    the crawler loop's speed.
 
     An element's result depends on its own iterates only, so it is the same in any batch (chunk size and device
     count change nothing); the loop runs in trips of :data:`NEWTON_UNROLL` iterations while any element of the
