@@ -485,7 +485,7 @@ def closed_loops():
     states = stack([start] * (2 * count))
     keys = jnp.tile(jax.random.split(jax.random.PRNGKey(0), count), (2, 1))  # the same noise draws for both methods
     vfc_params = pdw.vfc_default_params(F64)
-    ikc_params = pdw.ikc_default_params(F64)  # the IKC rollouts run on VFC's command parameters: the same
+    ikc_params = pdw.ikc_default_params(F64)  # the IKC half runs on VFC's command parameters, which are these
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(vfc_params.command), jax.tree.leaves(ikc_params)))
     switched = pdw_switch.SwitchedParams(vfc_params, jnp.asarray([0.0] * count + [1.0] * count, F64))  # IKC, VFC
     # 2 plant sub-steps of 5 ms (the stepper is L-stable; 5 sub-steps change these means by < 2 %).
