@@ -70,6 +70,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from jaxtrack.errors import ParameterError
 from jaxtrack.plants.rover import (
     _CORRECTION_TOLERANCE,
     FAST_STATES,
@@ -203,6 +204,11 @@ class PlantConstants:
         for name in params._fields:
             if name != "soil":
                 setattr(self, name, _leaf(getattr(params, name), self.dtype, batch))
+        if np.any(self.lateral_relaxation_length != 0):
+            raise ParameterError(
+                "bench_numpy_rover: vehicle.lateral_relaxation_length must be 0 here (the NumPy twin is the "
+                f"steady-state wheel), got {float(np.max(self.lateral_relaxation_length)):g} m"
+            )
         soil = params.soil
         lane = {name: _up(_leaf(getattr(soil, name), self.dtype, batch), 2) for name in soil._fields}
         self.soil = type(soil)(**lane)  # (B|1, 1, 1): lanes (B, 3 wheels, 2 directions)
@@ -927,9 +933,9 @@ def zero_output(c: PlantConstants, state: RoverState) -> RoverOutput:
 def plant_state(initial_state, batch: int, dtype) -> RoverState:
     """A :class:`RoverState` of (B, ...) arrays from a :class:`jaxtrack.plants.rover.RoverState`, unbatched or
     batched."""
-    shapes = ((3,), (3,), (3,), (3,), (), (3,))
-    return RoverState(*(np.broadcast_to(np.asarray(value, dtype), (batch,) + shape).copy()
-                        for value, shape in zip(initial_state, shapes)))
+    shapes = ((3,), (3,), (3,), (3,), (), (3,))  # the twin carries no lateral slip: its wheel is the steady one
+    return RoverState(*(np.broadcast_to(np.asarray(getattr(initial_state, name), dtype), (batch,) + shape).copy()
+                        for name, shape in zip(RoverState._fields, shapes)))
 
 
 # --------------------------------------------------------------------------------------------------------------

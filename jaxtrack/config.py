@@ -171,6 +171,9 @@ ROVER_SCHEMA: dict[str, dict[str, Field]] = {
         "gravity": _f(9.81, "m/s^2", 0.1, 100.0, "g"),
         "slip_velocity_floor": _f(5e-3, "m/s", 1e-7, 1.0, "epsilon of the slip and slip-angle denominators"),
         "rest_velocity_scale": _f(2e-3, "m/s", 1e-7, 1.0, "v_s, the travel-direction blend width tanh(V_x/v_s) of the wheel model"),
+        "lateral_relaxation_length": _f(0.0, "m", 0.0, 1.0, "sigma, rim travel over which each wheel's lateral slip "
+                                        "follows its steady value (0: the paper's steady-state wheel; about half "
+                                        "the contact arc, 0.01-0.045 m here, for transient lateral shear)"),
     },
     "terrain": {
         "soil": _choice("hit_lss1", sorted(SOILS), "soil preset (jaxtrack.terramechanics.SOILS) under all wheels"),

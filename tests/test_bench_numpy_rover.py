@@ -8,10 +8,12 @@ Float64 (conftest). Tolerances come from measurement (jax 0.10.2, NumPy 2.4, thi
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxtrack import bench, bench_numpy_rover, engine, experiment
 from jaxtrack import config as config_lib
 from jaxtrack import terramechanics as tm
+from jaxtrack.errors import ParameterError
 from jaxtrack.plants import rover
 
 F64 = jnp.float64
@@ -141,7 +143,8 @@ def test_linearisation_is_the_jax_linearisation():
     steer_rate = np.array([0.0, 0.3, -0.5, 0.1, 0.0, 0.02])
     command = rng.normal(0.39, 0.1, (rows, 3))
     loads = jax.vmap(rover.wheel_loads)(params, jnp.asarray(heading), jnp.asarray(steer))
-    frozen = rover._Frozen(loads, *(jnp.asarray(x) for x in (steer, steer_rate, heading, command)))
+    frozen = rover._Frozen(loads, *(jnp.asarray(x) for x in (steer, steer_rate, heading, command)),
+                           jnp.zeros((rows, 3)), jnp.full(rows, dt))
     want = jax.jit(jax.vmap(lambda p, f, z, x: rover._linearise_step(p, f, z, dt, x)))(params, frozen, fast, point)
 
     constants = bench_numpy_rover.PlantConstants(params, np.float64, rows)
@@ -149,3 +152,11 @@ def test_linearisation_is_the_jax_linearisation():
     got = bench_numpy_rover._linearise(constants, np_frozen, fast, np.float64(dt), point)
     for got_part, want_part in zip(got[:2] + got[2] + got[3], want[:2] + tuple(want[2]) + tuple(want[3])):
         _close(got_part, want_part, 1e-13)
+
+
+def test_the_twin_refuses_a_relaxing_lateral_slip():
+    """The NumPy twin is the steady-state wheel: a rover with ``lateral_relaxation_length`` > 0 is refused with a
+    one-line error naming the key, not run as a different model."""
+    params = rover.default_params("hit_lss1", 0.0, jnp.float64, lateral_relaxation_length=0.03)
+    with pytest.raises(ParameterError, match="vehicle.lateral_relaxation_length"):
+        bench_numpy_rover.PlantConstants(params, np.float64, 1)

@@ -139,6 +139,29 @@ def test_pdw_figures_and_trajectories_are_written(tasks):
     assert arrays["task3_hit_lss1_ikc/drawbar_pull"].shape == (round(HORIZON / 0.01), 3)
 
 
+def test_relaxed_lateral_slip_removes_the_stalled_climb_limit_cycle(tmp_path):
+    """VFC where its rover stalls (Task 1's rover on lunar_nominal at 12.95°: the front wheels spin at body slip
+    0.95, mean speed 1.5–3 mm/s). With the steady lateral law (σ = 0, the paper's wheel) the loop settles into a
+    limit cycle of four control periods within the first second; with the lateral slip relaxing over σ = 0.03 m of
+    rim travel (rover module docstring, Lateral slip at low speed) it does not. Measured over 0.5–1.5 s, float32,
+    seed 0: mean |F_L| 30.5 N and |T_in| 12.0 N m against 0.095 N and 0.31 N m (12 s runs, settled from 4 s:
+    24.7 N and 9.8 N m against 0.063 N and 0.026 N m; IKC 0.12 N and 0.33 N m)."""
+    overrides = ["experiment.duration=1.5", "evaluation.settle_time=0.5", "terrain.soil=lunar_nominal",
+                 "terrain.slope_deg=12.95"]
+    cfg = config.load(ROOT / "experiments" / "pdw_task1.toml", overrides)
+    steady = cfg.variants["vfc"]
+    relaxed = copy.deepcopy(steady)
+    relaxed["vehicle"]["lateral_relaxation_length"] = 0.03
+    document = experiment.run(config.Config(cfg.base, {"steady": steady, "relaxed": relaxed}, cfg.source), tmp_path,
+                              figures=False, log=lambda *args: None)
+    runs = document["runs"]
+    for metrics in runs.values():
+        assert metrics["diverged"] is False and metrics["unconverged_substeps"] == 0.0
+        assert metrics["body_slip"] > 0.9  # stalled either way
+    assert runs["steady"]["lateral_force"]["mean"] > 10.0 and runs["steady"]["T_in"]["mean"] > 4.0
+    assert runs["relaxed"]["lateral_force"]["mean"] < 0.5 and runs["relaxed"]["T_in"]["mean"] < 1.0
+
+
 # --------------------------------------------------------------------------------------------------------------
 # The CLI path and the metrics.json contract
 
@@ -195,6 +218,7 @@ def test_schema_describes_both_vehicles(capsys):
         ("vehicle.mass=-35", "vehicle.mass"),  # negative load
         ("vehicle.wheel_radius=0", "vehicle.wheel_radius"),
         ("vehicle.wheel_radius=-0.14", "vehicle.wheel_radius"),
+        ("vehicle.lateral_relaxation_length=-0.01", "vehicle.lateral_relaxation_length"),
         ("terrain.soil=mud", "terrain.soil"),
         ("terrain.phi_deg=75", "terrain.phi_deg"),
         ("terrain.n=0", "terrain.n"),

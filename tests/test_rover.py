@@ -275,6 +275,7 @@ def climbing_turn():
         wheel_angle=jnp.zeros(3),
         steer_angle=jnp.asarray(-0.05),
         motor_integral=jnp.array([0.001, -0.002, 0.0]),
+        lateral_slip=jnp.zeros(3),
     )
     return params, state, rover.RoverControl(jnp.array([0.38, 0.41, 0.40]), jnp.asarray(0.1))
 
@@ -327,6 +328,7 @@ def stalled_climb():
         wheel_angle=jnp.array([0.21955673, 0.21923545, 0.090371266]),
         steer_angle=jnp.asarray(0.061922912),
         motor_integral=jnp.array([0.0043718405, 0.004693069, -0.000544207]),
+        lateral_slip=jnp.zeros(3),
     )
     control = rover.RoverControl(jnp.array([0.39285713, 0.39285713, -0.0030738115]), jnp.asarray(0.0050658993))
     return params, state, control
@@ -357,6 +359,97 @@ def test_stalled_step_converges_to_the_backward_euler_root():
     assert float(output.unconverged) == 0.0
     np.testing.assert_allclose(np.asarray(rover._fast_vector(new)), root.x, rtol=0, atol=1e-9)
     assert abs(float(new.body_velocity[0]) - 1.983e-3) < 1e-6
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Lateral slip relaxation (RoverParams.lateral_relaxation_length σ > 0; module docstring, Lateral slip at low speed)
+
+
+def relaxing_turn():
+    """:func:`climbing_turn` with σ = 0.03 m and lateral slips off their steady values."""
+    params, state, control = climbing_turn()
+    params = params._replace(lateral_relaxation_length=jnp.asarray(0.03))
+    return params, state._replace(lateral_slip=jnp.array([0.02, -0.01, 0.05])), control
+
+
+def test_lateral_slip_relaxes_exponentially_at_constant_velocities():
+    """Closed form at constant (ω, V_x, V_y): t(T) = t_ss + (t₀ − t_ss) e^(−ρT/σ), ρ = √((rω)² + ε²). Backward Euler
+    over n steps of T/n converges to it at first order, with the error of its leading term; dt = 0 keeps t₀; σ = 0
+    gives t_ss."""
+    params = rover.default_params("hit_lss1", 0.0, F64, lateral_relaxation_length=0.03)
+    wheel_speed, v_x, v_y, start, horizon = 0.4, 0.05, 0.004, -0.02, 0.2
+    steady = v_y / math.sqrt(v_x**2 + 0.005**2)
+    rate = math.sqrt((0.14 * wheel_speed) ** 2 + 0.005**2) / 0.03
+    exact = steady + (start - steady) * math.exp(-rate * horizon)
+
+    def relaxed(n):
+        return float(jax.lax.fori_loop(
+            0, n, lambda _, t: rover.lateral_slip_in_effect(params, wheel_speed, v_x, v_y, t, horizon / n), start))
+
+    errors = [abs(relaxed(n) - exact) for n in (100, 200)]
+    # Backward Euler's leading global error for ẏ = −λy: (λh/2) λT e^(−λT) |y₀|.
+    leading = 0.5 * rate * (horizon / 100) * rate * horizon * math.exp(-rate * horizon) * abs(start - steady)
+    assert errors[0] == pytest.approx(leading, rel=0.01), (errors[0], leading)
+    assert 1.99 < errors[0] / errors[1] < 2.01
+    assert float(rover.lateral_slip_in_effect(params, wheel_speed, v_x, v_y, start, 0.0)) == start
+    steady_params = params._replace(lateral_relaxation_length=jnp.asarray(0.0))
+    assert float(rover.lateral_slip_in_effect(steady_params, wheel_speed, v_x, v_y, start, 1e-3)) == steady
+    rate_now = float(rover.lateral_slip_rate(params, wheel_speed, v_x, v_y, start))
+    assert rate_now == pytest.approx(rate * (steady - start), rel=1e-12)
+
+
+def test_relaxing_stepper_converges_to_radau_at_first_order():
+    """The step with σ > 0 (t eliminated in closed form inside the Newton solve) against SciPy's Radau on
+    ``state_derivative``, which carries ṫ = (ρ/σ)(t_ss − t) as a state. Measured at dt = 1 ms: u, v 2.8e-5, 1.0e-4
+    m/s; yaw rate 2.6e-4 rad/s; wheel speeds ≤ 2.6e-5 rad/s; lateral slips 1.3e-3–2.1e-3 (of 0.05); every error
+    halves with dt (ratios 1.93–2.13; the heading's 2.7)."""
+    params, state, control = relaxing_turn()
+    horizon = 0.25
+    reference = radau_reference(params, state, control, horizon)
+    errors = []
+    for dt in (1e-3, 5e-4):
+        final = np.asarray(rover.state_to_vector(simulate_to(params, state, control, dt, round(horizon / dt))[0]))
+        errors.append(np.abs(final - reference))
+    coarse, fine = errors
+    assert coarse[3:5].max() < 2e-4 and coarse[5] < 5e-4 and coarse[6:9].max() < 5e-5 and coarse[16:19].max() < 4e-3
+    assert np.abs(reference[16:19] - np.asarray(state.lateral_slip)).min() > 1e-2  # the slips did move
+    for index in (0, 1, 3, 4, 5, 6, 7, 8, 16, 17, 18):
+        assert 1.7 < coarse[index] / fine[index] < 2.3, (index, coarse[index], fine[index])
+
+
+def test_zero_relaxation_length_is_the_limit_of_short_ones():
+    """σ → 0 joins the steady wheel continuously: 100 steps of 2 ms at σ = 1e-7 and 1e-8 m differ from σ = 0 by
+    O(σ) (measured max 5.3e-8 and 5.3e-9 over the state vector)."""
+    params, state, control = relaxing_turn()
+    finals = [np.asarray(rover.state_to_vector(simulate_to(
+        params._replace(lateral_relaxation_length=jnp.asarray(length)), state, control, 2e-3, 100)[0]))
+        for length in (0.0, 1e-7, 1e-8)]
+    gaps = [np.abs(final - finals[0]).max() for final in finals[1:]]
+    assert gaps[0] < 5e-7 and 5.0 < gaps[0] / gaps[1] < 20.0, gaps
+
+
+def test_relaxing_step_derivatives_match_central_differences():
+    """Forward-mode derivatives of 25 steps of 2 ms with σ > 0 (the lateral slips at each step's start enter the
+    implicit step and its contact) with respect to σ, the initial lateral velocity, the PDW's speed command and its
+    initial lateral slip, against central differences of relative step 1e-5 in float64. Measured: agree to 3.6e-8
+    relative (1e-6: 5.0e-7)."""
+    params, state, control = relaxing_turn()
+
+    def outputs(x):
+        final, output = simulate_to(
+            params._replace(lateral_relaxation_length=x[0]),
+            state._replace(body_velocity=state.body_velocity.at[1].set(x[1]),
+                           lateral_slip=state.lateral_slip.at[2].set(x[3])),
+            control._replace(wheel_speed=control.wheel_speed.at[2].set(x[2])), 2e-3, 25)
+        return jnp.stack([output.lateral_force[2], output.drawbar_pull[0], final.lateral_slip[2],
+                          final.body_velocity[1]])
+
+    x = jnp.array([0.03, 0.003, 0.40, 0.05])
+    exact = np.asarray(jax.jacfwd(outputs)(x))
+    central = np.stack([(np.asarray(outputs(x.at[i].add(h))) - np.asarray(outputs(x.at[i].add(-h)))) / (2 * h)
+                        for i, h in enumerate(1e-5 * np.abs(np.asarray(x)))], axis=-1)
+    assert np.all(np.abs(exact) > 1e-5)
+    np.testing.assert_allclose(exact, central, rtol=1e-6, atol=0)
 
 
 def test_float32_plant_is_finite_and_close_to_float64():

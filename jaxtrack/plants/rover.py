@@ -78,6 +78,34 @@ bounds beyond (a hard clip's kink, next to the steep skidding branch near s = �
 Non-smooth points left: D's max (a kink where |V_x| = ε > |r ω| and where the larger of |r ω|, |V_x| changes; where
 r ω and V_x share their sign this is Wong's C¹ join at s = 0), the joins of S (C¹), and terramechanics' own.
 
+Lateral slip at low speed (``lateral_relaxation_length`` σ; 0 by default, the paper's steady-state wheel)
+---------------------------------------------------------------------------------------------------------
+The steady-state law makes F_L a function of tan β = V_y/√(V_x² + ε²) at every instant. Ishigami et al.'s lateral
+shear displacement j_y(θ) = r (θ₁ − θ)(1 − s) tan β (J. Field Robotics 24 (2007) 233–250) is the lateral travel
+V_y t of a rim element over its time in contact, t = (θ₁ − θ)/ω: the law holds once V_y has been steady for a
+contact time, which is seconds for a wheel rolling at a few mm/s. Below that the steady law is a lateral damper whose
+coefficient grows as 1/V_x. Measured (2026-12-18): VFC on a climb its rover cannot make (``pdw_task1``, lunar_nominal,
+12.95°, body slip 0.95, V_x ≈ 3 mm/s) settles into a limit cycle of four control periods with mean |F_L| 24.7 N and
+|T_in| 9.8 N m; six times the ε in β alone removes it (0.41 N), six times the ε in s alone does not (24.7 N).
+
+With σ > 0 each wheel carries the tan β in effect, t (:attr:`RoverState.lateral_slip`), which follows the steady
+value t_ss over the rim travel::
+
+    ṫ = (ρ/σ)(t_ss − t),   ρ = √((r ω)² + ε²),   F = wheel model at β = arctan t
+
+the single-contact-point transient model (Pacejka, Tire and Vehicle Dynamics, 3rd ed., 2012, ch. 7) with the rim
+speed r ω in place of the travel speed, because in Wong–Reece kinematics contact elements are renewed at r ω (the
+t above). In a steady state t = t_ss, the steady wheel. At low travel speed (V_x ≫ ε, slip s): (1 − s) ṫ ≈ V_y/σ
+− (ρ/σ)(1 − s) t, so the lateral shear builds with the lateral travel, a spring of the soil's shear stiffness
+instead of a damper ∝ 1/V_x; a spinning wheel (large r ω) relaxes fast. σ is about half the contact arc
+r (θ₁ − θ₂)/2 (the mean contact time of a rim element): 0.01–0.045 m for these wheels on the soil presets at
+39–150 N. The step eliminates t in closed form (backward Euler at the step's end velocities,
+t⁺ = (σ t + ρ h t_ss)/(σ + ρ h), :func:`lateral_slip_in_effect`), inside the Newton solve and its Jacobian, so the
+solve keeps its 9 unknowns. At σ = 0, t = t_ss and the results are bitwise those of the steady wheel. Measured with
+σ = 0.03 m (float32): the stalled climb above has |F_L| 0.063 N and |T_in| 0.026 N m (σ = 0.01 m: 0.073 and 0.030);
+on Tasks 1–3 IKC's mean |F_L|, f_in and T_in are unchanged to 1 %, and VFC's mean |F_L| goes 0.092 → 0.039,
+0.114 → 0.050 and 0.077 → 0.152 N (the turn of Task 3 lags), against IKC's 1.68, 0.305 and 4.04 N.
+
 Loads (:func:`wheel_loads`): static balance on the slope with the centre of mass at height h (``cg_height``)
 above the ground plane, contacts under the wheel centres (front (a, ±d), PDW (−l₂ − l₁ cos δ, −l₁ sin δ)):
 Σ N_i = m g cos α, Σ x_i N_i = h m g_x, Σ y_i N_i = h m g_y, so uphill the load moves to the PDW (38.7 N flat,
@@ -176,6 +204,8 @@ class RoverParams(NamedTuple):
       gravity: g [m/s²].
       slip_velocity_floor: ε [m/s], floor of the slip and slip-angle denominators; rest_velocity_scale: v_s [m/s],
         width of the contact's forward/reverse travel blend (module docstring).
+      lateral_relaxation_length: σ [m], rim travel over which the lateral slip in effect follows its steady value
+        (module docstring, Lateral slip at low speed); 0: the steady-state Wong–Reece wheel of the paper.
     """
 
     soil: tm.SoilParams
@@ -200,6 +230,7 @@ class RoverParams(NamedTuple):
     gravity: jax.Array
     slip_velocity_floor: jax.Array
     rest_velocity_scale: jax.Array
+    lateral_relaxation_length: jax.Array
 
 
 class RoverState(NamedTuple):
@@ -212,6 +243,8 @@ class RoverState(NamedTuple):
       wheel_angle: (3,) [rad] wheel rotation angles (encoders).
       steer_angle: () [rad] PDW steering angle δ (counter-clockwise).
       motor_integral: (3,) [rad] ξ_i, the integrated speed errors of the PI speed loops.
+      lateral_slip: (3,) [-] t_i = tan β in effect at each wheel (module docstring, Lateral slip at low speed): the
+        steady V_y/√(V_x² + ε²) of the last step's end when ``lateral_relaxation_length`` is 0, else the relaxed one.
     """
 
     pose: jax.Array
@@ -220,6 +253,7 @@ class RoverState(NamedTuple):
     wheel_angle: jax.Array
     steer_angle: jax.Array
     motor_integral: jax.Array
+    lateral_slip: jax.Array
 
 
 class RoverControl(NamedTuple):
@@ -288,6 +322,7 @@ PARAM_RANGES: dict[str, tuple[float, float]] = {
     "gravity": (0.0, 100.0),
     "slip_velocity_floor": (1e-7, 1.0),
     "rest_velocity_scale": (1e-7, 1.0),
+    "lateral_relaxation_length": (0.0, 1.0),
 }
 
 
@@ -332,6 +367,7 @@ def default_params(soil="hit_lss1", slope_deg: float = 0.0, dtype=jnp.float32, *
         gravity=9.81,
         slip_velocity_floor=5e-3,
         rest_velocity_scale=2e-3,
+        lateral_relaxation_length=0.0,
     )
     values = fill_defaults(values, overrides, "rover")
     params = RoverParams(soil=soil_params, **{k: jnp.asarray(v, dtype) for k, v in values.items()})
@@ -392,7 +428,7 @@ def _static_loads_np(p, heading, steer):
 def rest_state(pose=(0.0, 0.0, 0.0), dtype=jnp.float32) -> RoverState:
     """Rover at rest at ``pose`` (3,) [m, m, rad], PDW straight, motor integrators empty."""
     zeros3 = jnp.zeros(3, dtype)
-    return RoverState(jnp.asarray(pose, dtype), zeros3, zeros3, zeros3, jnp.zeros((), dtype), zeros3)
+    return RoverState(jnp.asarray(pose, dtype), zeros3, zeros3, zeros3, jnp.zeros((), dtype), zeros3, zeros3)
 
 
 def rolling_state(params: RoverParams, speed, pose=(0.0, 0.0, 0.0), dtype=jnp.float32) -> RoverState:
@@ -471,7 +507,9 @@ def _soft_clip_slip(slip):
     return jnp.where(below, lower, jnp.where(above, upper, slip))
 
 
-def wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity, lateral_velocity) -> WheelContact:
+def wheel_contact(
+    params: RoverParams, load, wheel_speed, longitudinal_velocity, lateral_velocity, lateral_slip=None
+) -> WheelContact:
     """Forces of one wheel on the soil from its spin and its centre's velocity (module docstring, Wheel–soil contact).
 
     The steady-state Wong–Reece wheel of :func:`jaxtrack.terramechanics.wheel_forces` is evaluated twice, for the
@@ -484,15 +522,53 @@ def wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity,
       params: :class:`RoverParams` (soil, wheel size, regularisation ε and v_s).
       load: W [N], scalar. wheel_speed: ω [rad/s], scalar.
       longitudinal_velocity, lateral_velocity: V_x, V_y [m/s], the wheel centre's velocity in the wheel frame.
+      lateral_slip: t = tan β [-] in effect (:func:`lateral_slip_in_effect`), scalar; None: the steady value
+        V_y/√(V_x² + ε²) of the paper's model.
 
     Returns:
       :class:`WheelContact`; slip and sinkage are the blend of the two geometries' values (slip in the travel
-      direction: positive drives the wheel along its travel).
+      direction: positive drives the wheel along its travel); slip_angle is arctan t.
     """
-    return _wheel_contact(params, load, wheel_speed, longitudinal_velocity, lateral_velocity)[0]
+    return _wheel_contact(params, load, wheel_speed, longitudinal_velocity, lateral_velocity, lateral_slip)[0]
 
 
-def _wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity, lateral_velocity, entry_guess=None):
+def steady_lateral_slip(params: RoverParams, longitudinal_velocity, lateral_velocity):
+    """tan β [-] of the steady-state model, V_y/√(V_x² + ε²) (module docstring, Wheel–soil contact)."""
+    return lateral_velocity / jnp.sqrt(longitudinal_velocity**2 + params.slip_velocity_floor**2)
+
+
+def lateral_slip_in_effect(params: RoverParams, wheel_speed, longitudinal_velocity, lateral_velocity, previous, dt):
+    """tan β [-] in effect at one wheel at the end of an interval ``dt`` [s] that started at ``previous`` (module
+    docstring, Lateral slip at low speed).
+
+    With σ = ``lateral_relaxation_length`` > 0, t relaxes towards the steady value t_ss over the rim travel
+    ρ = √((r ω)² + ε²): ṫ = (ρ/σ)(t_ss − t), integrated by backward Euler with (ω, V_x, V_y) at the interval's end,
+    t = (σ t₀ + ρ dt t_ss)/(σ + ρ dt); dt = 0 gives t₀ (the continuous-time state). With σ = 0, t = t_ss.
+
+    Args:
+      params: :class:`RoverParams`. wheel_speed: ω [rad/s]; longitudinal_velocity, lateral_velocity: V_x, V_y [m/s]
+        (wheel frame), scalars at the interval's end. previous: t₀ [-]. dt: [s], ≥ 0.
+    """
+    steady = steady_lateral_slip(params, longitudinal_velocity, lateral_velocity)
+    length = params.lateral_relaxation_length
+    relaxing = length > 0
+    travel = dt * jnp.sqrt((params.wheel_radius * wheel_speed) ** 2 + params.slip_velocity_floor**2)
+    relaxed = (length * previous + travel * steady) / jnp.where(relaxing, length + travel, 1.0)
+    return jnp.where(relaxing, relaxed, steady)
+
+
+def lateral_slip_rate(params: RoverParams, wheel_speed, longitudinal_velocity, lateral_velocity, lateral_slip):
+    """ṫ [1/s] of one wheel's lateral slip in effect (:func:`lateral_slip_in_effect`): (ρ/σ)(t_ss − t), 0 when σ = 0
+    (t is then the algebraic t_ss)."""
+    steady = steady_lateral_slip(params, longitudinal_velocity, lateral_velocity)
+    length = params.lateral_relaxation_length
+    relaxing = length > 0
+    rim = jnp.sqrt((params.wheel_radius * wheel_speed) ** 2 + params.slip_velocity_floor**2)
+    return jnp.where(relaxing, rim / jnp.where(relaxing, length, 1.0) * (steady - lateral_slip), 0.0)
+
+
+def _wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity, lateral_velocity, lateral_slip=None,
+                   entry_guess=None):
     """:func:`wheel_contact` and the entry angles θ₁ (2,) [rad] of its forward and reverse geometries; ``entry_guess``
     (2,) starts their iterations (:func:`jaxtrack.terramechanics.entry_angle`; None: Bekker's guess)."""
     floor = params.slip_velocity_floor
@@ -503,7 +579,9 @@ def _wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity
     # No clip on β (arctan bounds it by π/2): a clipped plateau would hide the lateral stiffness from the step's
     # Jacobian. |β| > 1 rad extrapolates Ishigami's model (it is fitted for moderate slip angles). β is even in V_x,
     # so both geometries see the same β (F_L is unchanged by the turn about the vertical, see the docstring).
-    slip_angle = jnp.arctan(lateral_velocity / jnp.sqrt(longitudinal_velocity**2 + floor**2))
+    if lateral_slip is None:
+        lateral_slip = steady_lateral_slip(params, longitudinal_velocity, lateral_velocity)
+    slip_angle = jnp.arctan(lateral_slip)
     wheel = tm.WheelParams(params.wheel_radius, params.wheel_width)
     if entry_guess is None:
         forces = jax.vmap(lambda s: tm.wheel_forces(params.soil, wheel, load, s, slip_angle))(slips)
@@ -560,13 +638,17 @@ def internal_force_torque(params: RoverParams, drawbar_pull, lateral_force, stee
 
 
 class _Frozen(NamedTuple):
-    """What one step holds constant: loads (3,), steering angle and rate, heading, commands."""
+    """What one step holds constant: loads (3,), steering angle and rate, heading, commands, the lateral slips (3,)
+    at the step's start and the interval (the step length; 0 for the continuous-time state derivative) over which
+    they relax (:func:`lateral_slip_in_effect`)."""
 
     loads: jax.Array
     steer_angle: jax.Array
     steer_rate: jax.Array
     heading: jax.Array
     command: jax.Array
+    lateral_slip: jax.Array
+    relaxation_interval: jax.Array
 
 
 def _wheel_kinematics(params: RoverParams, frozen: _Frozen, fast):
@@ -590,10 +672,12 @@ def _wheel_headings(frozen: _Frozen):
     return jnp.cos(headings), jnp.sin(headings)
 
 
-def _contact_vector(params: RoverParams, load, kinematics, entry_guess=None):
-    """One wheel's (F_DP, F_L, T, slip, slip angle, sinkage) (6,) from its (ω, V_x, V_y) (3,), and its entry angles
-    (2,) (:func:`_wheel_contact`)."""
-    contact, entry = _wheel_contact(params, load, kinematics[0], kinematics[1], kinematics[2], entry_guess)
+def _contact_vector(params: RoverParams, load, kinematics, previous_slip, interval, entry_guess=None):
+    """One wheel's (F_DP, F_L, T, slip, slip angle, sinkage) (6,) from its (ω, V_x, V_y) (3,), its lateral slip
+    relaxed from ``previous_slip`` over ``interval`` (:func:`lateral_slip_in_effect`), and its entry angles (2,)
+    (:func:`_wheel_contact`)."""
+    lateral_slip = lateral_slip_in_effect(params, *kinematics, previous_slip, interval)
+    contact, entry = _wheel_contact(params, load, *kinematics, lateral_slip, entry_guess)
     return jnp.stack(list(contact[:3]) + list(contact[3:])), entry
 
 
@@ -626,8 +710,8 @@ def _fast_rates(params: RoverParams, frozen: _Frozen, fast, wheel_forces):
 
 def _fast_rhs(params: RoverParams, frozen: _Frozen, fast):
     """d/dt of the fast states z (9,) and the wheel forces (9,) = (F_DP (3), F_L (3), T (3)) plus contacts."""
-    contact, _ = jax.vmap(_contact_vector, in_axes=(None, 0, 0))(
-        params, frozen.loads, _wheel_kinematics(params, frozen, fast)
+    contact, _ = jax.vmap(_contact_vector, in_axes=(None, 0, 0, 0, None))(
+        params, frozen.loads, _wheel_kinematics(params, frozen, fast), frozen.lateral_slip, frozen.relaxation_interval
     )
     rate, torque = _fast_rates(params, frozen, fast, contact[:, :3])
     record = WheelContact(*(contact[:, k] for k in range(6)))
@@ -659,15 +743,28 @@ def state_derivative(params: RoverParams, state: RoverState, control: RoverContr
     """
     steer_rate = _steer_rate(params, state.steer_angle, control)
     heading = state.pose[2]
-    frozen = _Frozen(
-        wheel_loads(params, heading, state.steer_angle), state.steer_angle, steer_rate, heading, control.wheel_speed
+    frozen = _continuous_frozen(params, state, steer_rate, control)
+    fast = _fast_vector(state)
+    rate, _ = _fast_rhs(params, frozen, fast)
+    kinematics = _wheel_kinematics(params, frozen, fast)
+    slip_rate = jax.vmap(lateral_slip_rate, in_axes=(None, 0, 0, 0, 0))(
+        params, kinematics[:, 0], kinematics[:, 1], kinematics[:, 2], state.lateral_slip
     )
-    rate, _ = _fast_rhs(params, frozen, _fast_vector(state))
     u, v = state.body_velocity[0], state.body_velocity[1]
     pose_rate = jnp.stack(
         [u * jnp.cos(heading) - v * jnp.sin(heading), u * jnp.sin(heading) + v * jnp.cos(heading), state.body_velocity[2]]
     )
-    return RoverState(pose_rate, rate[0:3], rate[3:6], state.wheel_speed, steer_rate, rate[6:9])
+    return RoverState(pose_rate, rate[0:3], rate[3:6], state.wheel_speed, steer_rate, rate[6:9], slip_rate)
+
+
+def _continuous_frozen(params: RoverParams, state: RoverState, steer_rate, control: RoverControl) -> _Frozen:
+    """:class:`_Frozen` of the continuous-time dynamics at ``state``: loads at (ψ, δ), lateral slips of the state
+    (no relaxation interval)."""
+    heading = state.pose[2]
+    return _Frozen(
+        wheel_loads(params, heading, state.steer_angle), state.steer_angle, steer_rate, heading, control.wheel_speed,
+        state.lateral_slip, jnp.zeros_like(heading),
+    )
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -847,8 +944,8 @@ def _linearise_step(params: RoverParams, frozen: _Frozen, fast, dt, point, entry
     def kinematics_of(z):
         return _wheel_kinematics(params, frozen, z)
 
-    def wheel_of(load, kinematics, guess):
-        contact, entry = _contact_vector(params, load, kinematics, guess)
+    def wheel_of(load, kinematics, previous_slip, guess):
+        contact, entry = _contact_vector(params, load, kinematics, previous_slip, frozen.relaxation_interval, guess)
         return contact, (contact, entry)
 
     def rates_of(z, wheel_forces):
@@ -859,8 +956,8 @@ def _linearise_step(params: RoverParams, frozen: _Frozen, fast, dt, point, entry
     kinematics_z = jax.jacfwd(kinematics_of)(point)  # (3, 3, 9)
     wheel_jacobian = jax.jacfwd(wheel_of, argnums=1, has_aux=True)
     guess_axis = None if entry_guess is None else 0
-    wheel_k, (wheel, entry) = jax.vmap(wheel_jacobian, in_axes=(0, 0, guess_axis))(
-        frozen.loads, kinematics, entry_guess
+    wheel_k, (wheel, entry) = jax.vmap(wheel_jacobian, in_axes=(0, 0, 0, guess_axis))(
+        frozen.loads, kinematics, frozen.lateral_slip, entry_guess
     )  # (3, 6, 3)
     wheel_z = jnp.einsum("wok,wkz->woz", wheel_k, kinematics_z)  # (3, 6, 9)
     ((rate_z, rate_f), (torque_z, torque_f)), (rate, torque) = jax.jacfwd(
@@ -881,7 +978,8 @@ def _linearise_step(params: RoverParams, frozen: _Frozen, fast, dt, point, entry
 
 def _steering_and_frozen(params: RoverParams, state: RoverState, control: RoverControl, dt):
     """Step item 1 (module docstring, Integrator): the steering angle δ⁺ at the step's end and what the step holds
-    constant (:class:`_Frozen`: loads and geometry at δ_mid, the average steering rate, the heading, the commands)."""
+    constant (:class:`_Frozen`: loads and geometry at δ_mid, the average steering rate, the heading, the commands,
+    the lateral slips at the step's start relaxing over dt)."""
     target = _steer_target(params, control)
     decay = jnp.exp(-dt / params.steer_time_constant)
     reach = params.steer_rate_limit * dt
@@ -889,7 +987,8 @@ def _steering_and_frozen(params: RoverParams, state: RoverState, control: RoverC
     steer_rate = (steer - state.steer_angle) / dt
     steer_mid = 0.5 * (state.steer_angle + steer)
     heading = state.pose[2]
-    return steer, _Frozen(wheel_loads(params, heading, steer_mid), steer_mid, steer_rate, heading, control.wheel_speed)
+    return steer, _Frozen(wheel_loads(params, heading, steer_mid), steer_mid, steer_rate, heading, control.wheel_speed,
+                          state.lateral_slip, dt)
 
 
 def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> tuple[RoverState, RoverOutput]:
@@ -924,7 +1023,13 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
     pose = state.pose + dt * jnp.stack(
         [velocity[0] * cos_h - velocity[1] * sin_h, velocity[0] * sin_h + velocity[1] * cos_h, velocity[2]]
     )
-    new_state = RoverState(pose, velocity, wheel_speed, state.wheel_angle + dt * wheel_speed, steer, integral)
+    kinematics = _wheel_kinematics(params, frozen, new_fast)
+    lateral_slip = jax.vmap(lateral_slip_in_effect, in_axes=(None, 0, 0, 0, 0, None))(
+        params, kinematics[:, 0], kinematics[:, 1], kinematics[:, 2], frozen.lateral_slip, dt
+    )
+    new_state = RoverState(
+        pose, velocity, wheel_speed, state.wheel_angle + dt * wheel_speed, steer, integral, lateral_slip
+    )
 
     drawbar_pull, lateral_force, soil_torque = end.forces[0:3], end.forces[3:6], end.forces[6:9]
     internal_force, internal_torque = internal_force_torque(params, drawbar_pull[2], lateral_force[2], steer_mid)
@@ -955,10 +1060,7 @@ def contact_output(params: RoverParams, state: RoverState, control: RoverControl
     if control is None:
         control = RoverControl(jnp.zeros(3, dtype), jnp.asarray(state.steer_angle - params.steer_offset, dtype))
     steer_rate = _steer_rate(params, state.steer_angle, control)
-    heading = state.pose[2]
-    frozen = _Frozen(
-        wheel_loads(params, heading, state.steer_angle), state.steer_angle, steer_rate, heading, control.wheel_speed
-    )
+    frozen = _continuous_frozen(params, state, steer_rate, control)
     rate, (_, contact, torque) = _fast_rhs(params, frozen, _fast_vector(state))
     velocity = state.body_velocity
     internal_force, internal_torque = internal_force_torque(
@@ -991,16 +1093,16 @@ class RoverVehicle:
 
 
 def state_to_vector(state: RoverState):
-    """Flatten a :class:`RoverState` to (16,) [X, Y, ψ, u, v, ω_z, ω_0..2, θ_0..2, δ, ξ_0..2]."""
+    """Flatten a :class:`RoverState` to (19,) [X, Y, ψ, u, v, ω_z, ω_0..2, θ_0..2, δ, ξ_0..2, t_0..2]."""
     return jnp.concatenate(
         [state.pose, state.body_velocity, state.wheel_speed, state.wheel_angle, state.steer_angle[None],
-         state.motor_integral]
+         state.motor_integral, state.lateral_slip]
     )
 
 
 def vector_to_state(vector) -> RoverState:
     """Inverse of :func:`state_to_vector`."""
-    return RoverState(vector[0:3], vector[3:6], vector[6:9], vector[9:12], vector[12], vector[13:16])
+    return RoverState(vector[0:3], vector[3:6], vector[6:9], vector[9:12], vector[12], vector[13:16], vector[16:19])
 
 
 # --------------------------------------------------------------------------------------------------------------
