@@ -143,10 +143,11 @@ def test_relaxed_lateral_slip_removes_the_stalled_climb_limit_cycle(tmp_path):
     """VFC where its rover stalls (Task 1's rover on lunar_nominal at 12.95°: the front wheels spin at body slip
     0.95, mean speed 1.5–3 mm/s). With the steady lateral law (σ = 0, the paper's wheel) the loop settles into a
     limit cycle of four control periods within the first second; with the lateral slip relaxing over σ = 0.03 m of
-    rim travel (rover module docstring, Lateral slip at low speed) it does not. Measured over 0.5–1.5 s, float32,
-    seed 0: mean |F_L| 30.5 N and |T_in| 12.0 N m against 0.095 N and 0.31 N m (12 s runs, settled from 4 s:
-    24.7 N and 9.8 N m against 0.063 N and 0.026 N m; IKC 0.12 N and 0.33 N m)."""
-    overrides = ["experiment.duration=1.5", "evaluation.settle_time=0.5", "terrain.soil=lunar_nominal",
+    rim travel (rover module docstring, Lateral slip at low speed) it does not. Measured over 0.3–0.6 s, float32,
+    seed 0: mean |F_L| 24.8 N and |T_in| 9.8 N m against 0.093 N and 0.37 N m (12 s runs, settled from 4 s:
+    24.7 N and 9.8 N m against 0.063 N and 0.026 N m; IKC 0.12 N and 0.33 N m). The horizon is the CLI test's
+    below, so the two share one compiled loop (two float32 variants of Task 1, 60 steps)."""
+    overrides = ["experiment.duration=0.6", "evaluation.settle_time=0.3", "terrain.soil=lunar_nominal",
                  "terrain.slope_deg=12.95"]
     cfg = config.load(ROOT / "experiments" / "pdw_task1.toml", overrides)
     steady = cfg.variants["vfc"]

@@ -246,19 +246,25 @@ def test_driven_rover_pushed_backwards_and_reversing_drive_stay_bounded():
     np.testing.assert_allclose(pull[-1], -np.asarray(forward_output.drawbar_pull), rtol=1e-2, atol=0.05)
 
 
-def radau_reference(params, state, control, horizon):
-    def rhs(vector):
-        return rover.state_to_vector(rover.state_derivative(params, rover.vector_to_state(vector), control))
+@jax.jit
+def _state_rate(params, vector, control):
+    return rover.state_to_vector(rover.state_derivative(params, rover.vector_to_state(vector), control))
 
-    rhs_jit, jacobian = jax.jit(rhs), jax.jit(jax.jacfwd(rhs))
+
+_state_rate_jacobian = jax.jit(jax.jacfwd(_state_rate, argnums=1))
+
+
+def radau_reference(params, state, control, horizon):
+    """The state vector after ``horizon`` [s] by SciPy's Radau on :func:`rover.state_derivative` (its Jacobian by
+    forward mode; params are arguments, so every scenario shares one compilation)."""
     solution = solve_ivp(
-        lambda t, y: np.asarray(rhs_jit(y)),
+        lambda t, y: np.asarray(_state_rate(params, y, control)),
         (0.0, horizon),
         np.asarray(rover.state_to_vector(state)),
         method="Radau",
         rtol=1e-8,
         atol=1e-12,
-        jac=lambda t, y: np.asarray(jacobian(y)),
+        jac=lambda t, y: np.asarray(_state_rate_jacobian(params, y, control)),
     )
     assert solution.success, solution.message
     return solution.y[:, -1]
@@ -429,10 +435,12 @@ def test_zero_relaxation_length_is_the_limit_of_short_ones():
 
 
 def test_relaxing_step_derivatives_match_central_differences():
-    """Forward-mode derivatives of 25 steps of 2 ms with σ > 0 (the lateral slips at each step's start enter the
-    implicit step and its contact) with respect to σ, the initial lateral velocity, the PDW's speed command and its
-    initial lateral slip, against central differences of relative step 1e-5 in float64. Measured: agree to 3.6e-8
-    relative (1e-6: 5.0e-7)."""
+    """Forward-mode derivatives of 25 steps of 2 ms (the lateral slips at each step's start enter the implicit step
+    and its contact) with respect to σ, the initial lateral velocity, the PDW's speed command and its initial lateral
+    slip, against central differences of relative step 1e-4 in float64, at σ = 0.03 m and (all but the σ column,
+    σ ≥ 0 being one-sided there) at σ = 0, where the initial lateral slip has no effect at all. At relative step
+    1e-5 the smallest entry, d v/d v₀ = 2.1e-6 at σ = 0 (a 6e-14 change of v = 3.2e-3 m/s), is off by 6.6e-6
+    relative: the solves' rounding over the step (steps of 1e-3 and 1e-4 agree with forward mode to 1e-8)."""
     params, state, control = relaxing_turn()
 
     def outputs(x):
@@ -444,12 +452,16 @@ def test_relaxing_step_derivatives_match_central_differences():
         return jnp.stack([output.lateral_force[2], output.drawbar_pull[0], final.lateral_slip[2],
                           final.body_velocity[1]])
 
-    x = jnp.array([0.03, 0.003, 0.40, 0.05])
-    exact = np.asarray(jax.jacfwd(outputs)(x))
-    central = np.stack([(np.asarray(outputs(x.at[i].add(h))) - np.asarray(outputs(x.at[i].add(-h)))) / (2 * h)
-                        for i, h in enumerate(1e-5 * np.abs(np.asarray(x)))], axis=-1)
-    assert np.all(np.abs(exact) > 1e-5)
-    np.testing.assert_allclose(exact, central, rtol=1e-6, atol=0)
+    for length, columns in ((0.03, slice(0, 4)), (0.0, slice(1, 4))):
+        x = jnp.array([length, 0.003, 0.40, 0.05])
+        exact = np.asarray(jax.jacfwd(outputs)(x))[:, columns]  # one compilation: x is traced
+        steps = (1e-4 * np.abs(np.asarray(x)))[columns]
+        first = columns.start
+        central = np.stack([(np.asarray(outputs(x.at[first + i].add(h))) - np.asarray(outputs(x.at[first + i].add(-h))))
+                            / (2 * h) for i, h in enumerate(steps)], axis=-1)
+        assert np.all(np.abs(exact[:3, :2]) > 1e-5), (length, exact)
+        np.testing.assert_allclose(exact, central, rtol=1e-6, atol=1e-12, err_msg=f"sigma = {length}")
+    assert np.all(exact[:, -1] == 0.0)  # σ = 0: the steady wheel does not remember its initial lateral slip
 
 
 def test_float32_plant_is_finite_and_close_to_float64():
