@@ -70,7 +70,6 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from jaxtrack.errors import ParameterError
 from jaxtrack.plants.rover import (
     _CORRECTION_TOLERANCE,
     FAST_STATES,
@@ -88,7 +87,7 @@ from jaxtrack.terramechanics import _GRADED_WEIGHTS, _GRADING, _MAX_STRESS_RATIO
 
 class RoverState(NamedTuple):
     """Batched :class:`jaxtrack.plants.rover.RoverState`: pose, body_velocity, wheel_speed, wheel_angle,
-    motor_integral (B, 3); steer_angle (B,)."""
+    motor_integral, lateral_slip (B, 3); steer_angle (B,)."""
 
     pose: np.ndarray
     body_velocity: np.ndarray
@@ -96,6 +95,7 @@ class RoverState(NamedTuple):
     wheel_angle: np.ndarray
     steer_angle: np.ndarray
     motor_integral: np.ndarray
+    lateral_slip: np.ndarray
 
 
 class RoverOutput(NamedTuple):
@@ -204,11 +204,6 @@ class PlantConstants:
         for name in params._fields:
             if name != "soil":
                 setattr(self, name, _leaf(getattr(params, name), self.dtype, batch))
-        if np.any(self.lateral_relaxation_length != 0):
-            raise ParameterError(
-                "bench_numpy_rover: vehicle.lateral_relaxation_length must be 0 here (the NumPy twin is the "
-                f"steady-state wheel), got {float(np.max(self.lateral_relaxation_length)):g} m"
-            )
         soil = params.soil
         lane = {name: _up(_leaf(getattr(soil, name), self.dtype, batch), 2) for name in soil._fields}
         self.soil = type(soil)(**lane)  # (B|1, 1, 1): lanes (B, 3 wheels, 2 directions)
@@ -552,12 +547,39 @@ def _soft_clip_slip(slip):
     return value, np.where(below, lower, np.where(above, upper, 1.0))
 
 
+def lateral_slip_in_effect(c: PlantConstants, wheel_speed, longitudinal, lateral, previous, interval,
+                           derivatives: bool = False):
+    """tan β in effect (B, 3) (``rover.lateral_slip_in_effect``): the steady V_y/√(V_x² + ε²) for σ = 0, else relaxed
+    from ``previous`` (B, 3) over ``interval`` [s] by backward Euler at these velocities; with ``derivatives`` also
+    its tangents (B, 3, 3) along (ω, V_x, V_y)."""
+    floor = _up(c.slip_velocity_floor, 1)
+    radius = _up(c.wheel_radius, 1)
+    length = _up(c.lateral_relaxation_length, 1)
+    rho = np.sqrt(longitudinal**2 + floor**2)
+    steady = lateral / rho
+    relaxing = length > 0
+    rim = radius * wheel_speed
+    rim_speed = np.sqrt(rim**2 + floor**2)
+    travel = interval * rim_speed
+    denominator = np.where(relaxing, length + travel, 1.0)
+    slip = np.where(relaxing, (length * previous + travel * steady) / denominator, steady)
+    if not derivatives:
+        return slip
+    zeros = np.zeros_like(rim)
+    d_steady = np.stack([zeros, -(lateral * (longitudinal / rho)) / rho**2, 1.0 / rho + zeros], axis=-1)
+    d_travel = np.stack([interval * radius * rim / rim_speed + zeros, zeros, zeros], axis=-1)
+    weight = np.where(relaxing, travel / denominator, 1.0)[..., None]
+    lag = np.where(relaxing, length * (steady - previous) / denominator**2, 0.0)[..., None]
+    return slip, weight * d_steady + lag * d_travel
+
+
 def wheel_contact(c: PlantConstants, load, wheel_speed, longitudinal, lateral, derivatives: bool = False,
-                  entry_guess=None):
+                  entry_guess=None, previous_slip=None, interval=0.0):
     """The contacts of the three wheels (``rover.wheel_contact``): (B, 3, 6) = (F_DP, F_L, T, slip, β, sinkage) and,
     with ``derivatives``, their Jacobian (B, 3, 6, 3) in (ω, V_x, V_y) and the entry angles (B, 3, 2) of the
     forward and reverse geometries. Inputs (B, 3); ``entry_guess`` (B, 3, 2) starts the entry-angle solves (None:
-    Bekker's guess)."""
+    Bekker's guess); β = arctan of :func:`lateral_slip_in_effect` from ``previous_slip`` (B, 3) over ``interval``
+    (None: zeros, for σ = 0 unused)."""
     floor = _up(c.slip_velocity_floor, 1)
     radius = _up(c.wheel_radius, 1)
     rim = radius * wheel_speed
@@ -567,8 +589,9 @@ def wheel_contact(c: PlantConstants, load, wheel_speed, longitudinal, lateral, d
     difference = rim - longitudinal
     slip = difference / denominator
     slips, clip_slope = _soft_clip_slip(np.stack([slip, -slip], axis=-1))
-    rho = np.sqrt(longitudinal**2 + floor**2)
-    ratio = lateral / rho
+    if previous_slip is None:
+        previous_slip = np.zeros_like(rim)
+    ratio, d_ratio = lateral_slip_in_effect(c, wheel_speed, longitudinal, lateral, previous_slip, interval, True)
     slip_angle = np.arctan(ratio)
     tan_beta = np.tan(slip_angle)[..., None]
     forces = _wheel_forces(c, load[..., None], slips, tan_beta, derivatives, entry_guess)
@@ -596,7 +619,6 @@ def wheel_contact(c: PlantConstants, load, wheel_speed, longitudinal, lateral, d
     d_difference = np.stack([radius + zeros, -1.0 + zeros, zeros], axis=-1)
     d_slip = d_difference / denominator[..., None] - (difference / denominator**2)[..., None] * d_den
     d_slips = (clip_slope * np.array([1.0, -1.0], c.dtype))[..., None] * d_slip[..., None, :]  # (B, 3, 2, 3)
-    d_ratio = np.stack([zeros, -(lateral * (longitudinal / rho)) / rho**2, 1.0 / rho + zeros], axis=-1)
     d_angle = d_ratio / (1.0 + ratio * ratio)[..., None]  # (B, 3, 3)
     d_forward = np.stack([zeros, 0.5 * ((1.0 - blend * blend) / scale) + zeros, zeros], axis=-1)
 
@@ -630,14 +652,17 @@ def wheel_contact(c: PlantConstants, load, wheel_speed, longitudinal, lateral, d
 
 
 class _Frozen(NamedTuple):
-    """What one step holds: loads (B, 3), steering angle, rate, heading (B,), commands (B, 3); and the geometry at
-    the steering angle: wheel positions x, y (B, 3) and the wheel headings' cos, sin (B, 3)."""
+    """What one step holds: loads (B, 3), steering angle, rate, heading (B,), commands (B, 3), the lateral slips at
+    the step's start (B, 3) and the interval they relax over [s]; and the geometry at the steering angle: wheel
+    positions x, y (B, 3) and the wheel headings' cos, sin (B, 3)."""
 
     loads: np.ndarray
     steer_angle: np.ndarray
     steer_rate: np.ndarray
     heading: np.ndarray
     command: np.ndarray
+    lateral_slip: np.ndarray
+    interval: Any
     x: np.ndarray
     y: np.ndarray
     cos_h: np.ndarray
@@ -672,11 +697,12 @@ def wheel_loads(c: PlantConstants, heading, steer_angle):
     return np.stack([0.5 * (front + difference), 0.5 * (front - difference), rear], axis=-1)
 
 
-def _frozen(c: PlantConstants, loads, steer_angle, steer_rate, heading, command) -> _Frozen:
+def _frozen(c: PlantConstants, loads, steer_angle, steer_rate, heading, command, lateral_slip, interval) -> _Frozen:
     x, y = wheel_positions(c, steer_angle)
     zero = np.zeros_like(steer_angle)
     headings = np.stack([zero, zero, steer_angle], axis=-1)
-    return _Frozen(loads, steer_angle, steer_rate, heading, command, x, y, np.cos(headings), np.sin(headings))
+    return _Frozen(loads, steer_angle, steer_rate, heading, command, lateral_slip, interval, x, y, np.cos(headings),
+                   np.sin(headings))
 
 
 def _kinematics(c: PlantConstants, f: _Frozen, fast):
@@ -746,7 +772,8 @@ def _linearise(c: PlantConstants, f: _Frozen, fast, dt, point, entry_guess=None)
     (B, 3, 2), the entry-angle solves started from ``entry_guess`` (``_linearise_step``)."""
     dtype = c.dtype
     omega, longitudinal, lateral = _kinematics(c, f, point)
-    wheel, wheel_k, entry = wheel_contact(c, f.loads, omega, longitudinal, lateral, True, entry_guess)
+    wheel, wheel_k, entry = wheel_contact(c, f.loads, omega, longitudinal, lateral, True, entry_guess, f.lateral_slip,
+                                          f.interval)
     wheel_z = wheel_k @ _kinematics_jacobian(f, dtype)  # (B, 3, 6, 9)
     rates, torque, torque_slope, winding_up = _rates(c, f, point, wheel[..., :3])
     drawbar_z, lateral_z, torque_z = wheel_z[:, :, 0], wheel_z[:, :, 1], wheel_z[:, :, 2]
@@ -884,7 +911,8 @@ def plant_step(c: PlantConstants, state: RoverState, control: Control, dt):
     steer_rate = (steer - state.steer_angle) / dt
     steer_mid = 0.5 * (state.steer_angle + steer)
     heading = state.pose[:, 2]
-    frozen = _frozen(c, wheel_loads(c, heading, steer_mid), steer_mid, steer_rate, heading, control.wheel_speed)
+    frozen = _frozen(c, wheel_loads(c, heading, steer_mid), steer_mid, steer_rate, heading, control.wheel_speed,
+                     state.lateral_slip, dt)
     fast = _fast_vector(state)
     with np.errstate(all="ignore"):
         new_fast, end, converged = _newton(c, lambda point, guess: _linearise(c, frozen, fast, dt, point, guess), fast)
@@ -895,7 +923,10 @@ def plant_step(c: PlantConstants, state: RoverState, control: Control, dt):
         [velocity[:, 0] * cos_h - velocity[:, 1] * sin_h, velocity[:, 0] * sin_h + velocity[:, 1] * cos_h,
          velocity[:, 2]], axis=-1,
     )
-    new_state = RoverState(pose, velocity, wheel_speed, state.wheel_angle + dt * wheel_speed, steer, integral)
+    with np.errstate(all="ignore"):
+        lateral_slip = lateral_slip_in_effect(c, *_kinematics(c, frozen, new_fast), state.lateral_slip, dt)
+    new_state = RoverState(pose, velocity, wheel_speed, state.wheel_angle + dt * wheel_speed, steer, integral,
+                           lateral_slip)
     drawbar_pull, lateral_force, soil_torque = end.forces[:, 0:3], end.forces[:, 3:6], end.forces[:, 6:9]
     internal_force, internal_torque = internal_force_torque(c, drawbar_pull[:, 2], lateral_force[:, 2], steer_mid)
     body_rate = (velocity - state.body_velocity) / dt
@@ -915,10 +946,11 @@ def zero_output(c: PlantConstants, state: RoverState) -> RoverOutput:
     lag = (_steer_target(c, steer - c.steer_offset) - steer) / c.steer_time_constant
     steer_rate = np.clip(lag, -c.steer_rate_limit, c.steer_rate_limit)
     heading = state.pose[:, 2]
-    frozen = _frozen(c, wheel_loads(c, heading, steer), steer, steer_rate, heading, np.zeros_like(state.wheel_speed))
+    frozen = _frozen(c, wheel_loads(c, heading, steer), steer, steer_rate, heading, np.zeros_like(state.wheel_speed),
+                     state.lateral_slip, 0.0)
     fast = _fast_vector(state)
     with np.errstate(all="ignore"):
-        contact = wheel_contact(c, frozen.loads, *_kinematics(c, frozen, fast))
+        contact = wheel_contact(c, frozen.loads, *_kinematics(c, frozen, fast), previous_slip=state.lateral_slip)
     rates, torque, _, _ = _rates(c, frozen, fast, contact[..., :3])
     velocity = state.body_velocity
     internal_force, internal_torque = internal_force_torque(c, contact[:, 2, 0], contact[:, 2, 1], steer)
@@ -933,7 +965,7 @@ def zero_output(c: PlantConstants, state: RoverState) -> RoverOutput:
 def plant_state(initial_state, batch: int, dtype) -> RoverState:
     """A :class:`RoverState` of (B, ...) arrays from a :class:`jaxtrack.plants.rover.RoverState`, unbatched or
     batched."""
-    shapes = ((3,), (3,), (3,), (3,), (), (3,))  # the twin carries no lateral slip: its wheel is the steady one
+    shapes = ((3,), (3,), (3,), (3,), (), (3,), (3,))
     return RoverState(*(np.broadcast_to(np.asarray(getattr(initial_state, name), dtype), (batch,) + shape).copy()
                         for name, shape in zip(RoverState._fields, shapes)))
 

@@ -8,12 +8,10 @@ Float64 (conftest). Tolerances come from measurement (jax 0.10.2, NumPy 2.4, thi
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from jaxtrack import bench, bench_numpy_rover, engine, experiment
 from jaxtrack import config as config_lib
 from jaxtrack import terramechanics as tm
-from jaxtrack.errors import ParameterError
 from jaxtrack.plants import rover
 
 F64 = jnp.float64
@@ -43,10 +41,11 @@ def _close(actual, desired, relative, floor=0.0):
 
 
 def test_numpy_rover_loop_is_the_jax_loop():
-    """Noise off, float64: 150 control steps (1.5 s, 300 plant sub-steps of 5 ms) of four rollouts with their own
+    """Noise off, float64: 150 control steps (1.5 s, 300 plant sub-steps of 5 ms) of five rollouts with their own
     plant and controller parameters — pdw_task1's IKC and VFC on HIT-LSS1 (the bench's loop), VFC on Ishigami's
     regolith (rear sinkage λ = 0.9, its own K_y, c₁, c₂), IKC on LETE sand with a slip-dependent sinkage exponent
-    (n₁ = 0.3) — in NumPy reproduce the engine's batched rollout tick by tick.
+    (n₁ = 0.3), VFC with the lateral slip relaxing over σ = 0.03 m — in NumPy reproduce the engine's batched rollout
+    tick by tick.
 
     Tolerances. Measured differences: poses ≤ 3e-17 m (a few ulps of the 0.08 m driven), body velocities ≤ 6e-17
     m/s, wheel speeds ≤ 1.4e-16 rad/s, the ticks' wheel forces ≤ 4.3e-14 N (5e-16 of the 83 N peak), the ADRC states
@@ -63,6 +62,7 @@ def test_numpy_rover_loop_is_the_jax_loop():
         _built("vfc"),
         _built("vfc", "terrain.soil=ishigami_regolith"),
         _built("ikc", "terrain.soil=lete_sand", "terrain.n1=0.3"),
+        _built("vfc", "vehicle.lateral_relaxation_length=0.03"),
     ]
     batch, steps = len(cases), 150
     loop = cases[0].loop
@@ -97,6 +97,8 @@ def test_numpy_rover_loop_is_the_jax_loop():
     _close(trace.lateral_force, lateral, 1e-11)
     np.testing.assert_allclose(np_final.plant.motor_integral, final.plant.motor_integral, rtol=0, atol=1e-12)
     np.testing.assert_allclose(np_final.plant.wheel_angle, final.plant.wheel_angle, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np_final.plant.lateral_slip, final.plant.lateral_slip, rtol=0, atol=1e-12)
+    assert np.max(np.abs(np.asarray(final.plant.lateral_slip[4]))) > 1e-3  # the relaxing rollout's slips moved
     output, np_output = final.plant_output, np_final.plant_output
     for name in ("drawbar_pull", "lateral_force", "soil_torque", "motor_torque", "load", "internal_force",
                  "internal_torque"):
@@ -117,7 +119,8 @@ def test_linearisation_is_the_jax_linearisation():
     """One backward-Euler linearisation (residual, its 9×9 Jacobian, the contact and its Jacobian) of the NumPy loop
     against ``rover._linearise_step`` (``jax.jacfwd`` through the wheel model and the implicit entry angle), on two
     soils and on rollouts that the loop test does not reach: reversing, a wheel spinning against its travel (slips
-    beyond ±1, in the soft clip's tails), near rest (speeds below ε), steering fast, 8° slope.
+    beyond ±1, in the soft clip's tails), near rest (speeds below ε), steering fast, 8° slope; four of the six rows
+    with the lateral slip relaxing (σ = 0.02 m) from random slips at the step's start.
 
     Tolerance: measured, every part agrees to ≤ 1.5e-15 of its largest entry (the slip's Jacobian; the residual and
     the 9×9 Jacobian ≤ 4e-16). Entry by entry the largest relative differences, up to ~5e-10, are the V_x-derivatives
@@ -129,7 +132,8 @@ def test_linearisation_is_the_jax_linearisation():
     rng = np.random.default_rng(7)
     rows, dt = 6, 0.005
     soils = [tm.soil("hit_lss1", F64), tm.soil("ishigami_regolith", F64)]
-    params = _stack(*(rover.default_params(soils[i % 2], 8.0 * (i % 3 == 2), F64, steer_offset=0.05)
+    params = _stack(*(rover.default_params(soils[i % 2], 8.0 * (i % 3 == 2), F64, steer_offset=0.05,
+                                           lateral_relaxation_length=0.02 * (i % 3 != 0))  # 4 rows relaxing
                       for i in range(rows)))
     velocity = np.array([[0.05, 0.002, 0.01], [-0.03, 0.004, -0.05], [0.002, -0.001, 0.02],
                          [0.05, -0.01, 0.2], [0.001, 0.0005, -0.004], [0.06, 0.0, 0.0]])
@@ -143,20 +147,15 @@ def test_linearisation_is_the_jax_linearisation():
     steer_rate = np.array([0.0, 0.3, -0.5, 0.1, 0.0, 0.02])
     command = rng.normal(0.39, 0.1, (rows, 3))
     loads = jax.vmap(rover.wheel_loads)(params, jnp.asarray(heading), jnp.asarray(steer))
-    frozen = rover._Frozen(loads, *(jnp.asarray(x) for x in (steer, steer_rate, heading, command)),
-                           jnp.zeros((rows, 3)), jnp.full(rows, dt))
+    previous_slip = rng.normal(0.0, 0.05, (rows, 3))
+    frozen = rover._Frozen(loads, *(jnp.asarray(x) for x in (steer, steer_rate, heading, command, previous_slip)),
+                           jnp.full(rows, dt))
     want = jax.jit(jax.vmap(lambda p, f, z, x: rover._linearise_step(p, f, z, dt, x)))(params, frozen, fast, point)
 
     constants = bench_numpy_rover.PlantConstants(params, np.float64, rows)
-    np_frozen = bench_numpy_rover._frozen(constants, np.asarray(loads), steer, steer_rate, heading, command)
+    np_frozen = bench_numpy_rover._frozen(constants, np.asarray(loads), steer, steer_rate, heading, command,
+                                          previous_slip, np.float64(dt))
     got = bench_numpy_rover._linearise(constants, np_frozen, fast, np.float64(dt), point)
     for got_part, want_part in zip(got[:2] + got[2] + got[3], want[:2] + tuple(want[2]) + tuple(want[3])):
         _close(got_part, want_part, 1e-13)
 
-
-def test_the_twin_refuses_a_relaxing_lateral_slip():
-    """The NumPy twin is the steady-state wheel: a rover with ``lateral_relaxation_length`` > 0 is refused with a
-    one-line error naming the key, not run as a different model."""
-    params = rover.default_params("hit_lss1", 0.0, jnp.float64, lateral_relaxation_length=0.03)
-    with pytest.raises(ParameterError, match="vehicle.lateral_relaxation_length"):
-        bench_numpy_rover.PlantConstants(params, np.float64, 1)
