@@ -286,15 +286,18 @@ def climbing_turn():
     return params, state, rover.RoverControl(jnp.array([0.38, 0.41, 0.40]), jnp.asarray(0.1))
 
 
-def test_stepper_converges_to_radau_at_first_order():
-    params, state, control = climbing_turn()
-    horizon = 0.25
+def errors_against_radau(params, state, control, horizon=0.25):
+    """|state vector − Radau's| after ``horizon`` [s] with steps of 1 ms and 0.5 ms, and Radau's state vector."""
     reference = radau_reference(params, state, control, horizon)
     errors = []
     for dt in (1e-3, 5e-4):
         final = np.asarray(rover.state_to_vector(simulate_to(params, state, control, dt, round(horizon / dt))[0]))
         errors.append(np.abs(final - reference))
-    coarse, fine = errors
+    return errors[0], errors[1], reference
+
+
+def test_stepper_converges_to_radau_at_first_order():
+    coarse, fine, _ = errors_against_radau(*climbing_turn())
     # Measured at dt = 1 ms: position 1.2e-5 m; u, v 5.0e-6, 1.0e-6 m/s; yaw rate 2.0e-5 rad/s; wheel speeds
     # ≤ 2.9e-6 rad/s; halving dt halves each (first order, dominated by the pose update with the end-of-step
     # velocities). Radau's own error (rtol 1e-8) is below 1e-9.
@@ -410,13 +413,7 @@ def test_relaxing_stepper_converges_to_radau_at_first_order():
     m/s; yaw rate 2.6e-4 rad/s; wheel speeds ≤ 2.6e-5 rad/s; lateral slips 1.3e-3–2.1e-3 (of 0.05); every error
     halves with dt (ratios 1.93–2.13; the heading's 2.7)."""
     params, state, control = relaxing_turn()
-    horizon = 0.25
-    reference = radau_reference(params, state, control, horizon)
-    errors = []
-    for dt in (1e-3, 5e-4):
-        final = np.asarray(rover.state_to_vector(simulate_to(params, state, control, dt, round(horizon / dt))[0]))
-        errors.append(np.abs(final - reference))
-    coarse, fine = errors
+    coarse, fine, reference = errors_against_radau(params, state, control)
     assert coarse[3:5].max() < 2e-4 and coarse[5] < 5e-4 and coarse[6:9].max() < 5e-5 and coarse[16:19].max() < 4e-3
     assert np.abs(reference[16:19] - np.asarray(state.lateral_slip)).min() > 1e-2  # the slips did move
     for index in (0, 1, 3, 4, 5, 6, 7, 8, 16, 17, 18):
