@@ -137,7 +137,8 @@ Coulomb friction. One step of length h is
    in ``RoverOutput.unconverged`` (the experiments' metric ``unconverged_substeps``). For a dissipative (monotone)
    friction law backward Euler has one solution, without the overshoot of a single linearisation on a saturating
    law (the chattering at rest); it is L-stable and first order;
-3. pose with the new velocities at the mid-step heading, wheel angles with the new wheel speeds.
+3. pose with the new velocities at the mid-step heading, wheel angles with the new wheel speeds, lateral slips
+   t⁺ at the new velocities (Lateral slip at low speed; the forces of item 2 already use them).
 
 The step is differentiable: ``jax.lax.custom_root`` gives z⁺ the implicit-function derivative
 dz⁺ = (I − h ∂f/∂z)⁻¹ (dz + h ∂f/∂p dp) at the root (the iterations are not differentiated), and the reported contact
