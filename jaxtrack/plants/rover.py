@@ -550,10 +550,9 @@ def lateral_slip_in_effect(params: RoverParams, wheel_speed, longitudinal_veloci
       params: :class:`RoverParams`. wheel_speed: ω [rad/s]; longitudinal_velocity, lateral_velocity: V_x, V_y [m/s]
         (wheel frame), scalars at the interval's end. previous: t₀ [-]. dt: [s], ≥ 0.
     """
-    steady = steady_lateral_slip(params, longitudinal_velocity, lateral_velocity)
-    length = params.lateral_relaxation_length
-    relaxing = length > 0
-    travel = dt * jnp.sqrt((params.wheel_radius * wheel_speed) ** 2 + params.slip_velocity_floor**2)
+    steady, rim_speed, length, relaxing = _relaxation_terms(params, wheel_speed, longitudinal_velocity,
+                                                            lateral_velocity)
+    travel = dt * rim_speed
     relaxed = (length * previous + travel * steady) / jnp.where(relaxing, length + travel, 1.0)
     return jnp.where(relaxing, relaxed, steady)
 
@@ -561,11 +560,17 @@ def lateral_slip_in_effect(params: RoverParams, wheel_speed, longitudinal_veloci
 def lateral_slip_rate(params: RoverParams, wheel_speed, longitudinal_velocity, lateral_velocity, lateral_slip):
     """ṫ [1/s] of one wheel's lateral slip in effect (:func:`lateral_slip_in_effect`): (ρ/σ)(t_ss − t), 0 when σ = 0
     (t is then the algebraic t_ss)."""
+    steady, rim_speed, length, relaxing = _relaxation_terms(params, wheel_speed, longitudinal_velocity,
+                                                            lateral_velocity)
+    return jnp.where(relaxing, rim_speed / jnp.where(relaxing, length, 1.0) * (steady - lateral_slip), 0.0)
+
+
+def _relaxation_terms(params: RoverParams, wheel_speed, longitudinal_velocity, lateral_velocity):
+    """t_ss, the rim speed ρ = √((r ω)² + ε²) [m/s], σ [m] and whether σ > 0, for one wheel."""
     steady = steady_lateral_slip(params, longitudinal_velocity, lateral_velocity)
+    rim_speed = jnp.sqrt((params.wheel_radius * wheel_speed) ** 2 + params.slip_velocity_floor**2)
     length = params.lateral_relaxation_length
-    relaxing = length > 0
-    rim = jnp.sqrt((params.wheel_radius * wheel_speed) ** 2 + params.slip_velocity_floor**2)
-    return jnp.where(relaxing, rim / jnp.where(relaxing, length, 1.0) * (steady - lateral_slip), 0.0)
+    return steady, rim_speed, length, length > 0
 
 
 def _wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity, lateral_velocity, lateral_slip=None,
