@@ -37,9 +37,8 @@ The split at θ_m puts σ's kink on a region boundary. cos θ − cos θ₁ is e
 The entry angle θ₁ solves W = F_z(θ₁) (F_z increases with θ₁ at fixed s) by a bracketed, safeguarded Newton
 iteration on [0, π/2] with at most ``SOLVER_ITERATIONS`` trips (a ``lax.while_loop`` in which each element stops
 after a Newton step of a few ulps or at the iteration's fixed point; see ``_safeguarded_newton``), started from
-Bekker's closed-form static sinkage or from a given guess (a warm start, :func:`entry_angle`); it is wrapped in
-``jax.lax.custom_root`` so derivatives come from the implicit function theorem, dθ₁/dp = −(∂F_z/∂p)/(∂F_z/∂θ₁),
-not from the iterations. When even θ₁ = π/2 (sinkage = r) cannot carry the load
+Bekker's closed-form static sinkage or from a given guess (a warm start, :func:`entry_angle`); a ``jax.custom_jvp``
+gives its derivatives by the implicit function theorem, dθ₁/dp = −(∂F_z/∂p)/(∂F_z/∂θ₁), not through the iterations. When even θ₁ = π/2 (sinkage = r) cannot carry the load
 the solver returns π/2 and ``WheelForces.vertical_residual`` is negative; :func:`validate_operating_point` rejects
 such inputs.
 
@@ -452,12 +451,8 @@ def _safeguarded_newton(residual, guess):
     return root
 
 
-def _scalar_tangent_solve(linear, rhs):
-    return rhs / linear(jnp.ones_like(rhs))
-
-
 def entry_angle(soil_params: SoilParams, wheel_params: WheelParams, load, slip, guess=None):
-    """θ₁ [rad] with F_z(θ₁) = W at slip s (vertical balance); implicit derivatives via ``jax.lax.custom_root``.
+    """θ₁ [rad] with F_z(θ₁) = W at slip s (vertical balance); implicit derivatives (``jax.custom_jvp``).
 
     Args:
       soil_params, wheel_params: as in :func:`contact_forces`.
@@ -466,19 +461,43 @@ def entry_angle(soil_params: SoilParams, wheel_params: WheelParams, load, slip, 
       guess: optional θ₁ [rad] to start the Newton iteration from, e.g. the root of a nearby operating point (a
         warm start: 2 trips instead of 6 from a guess 1e-4 off); not finite (or omitted): Bekker's static sinkage.
         It only changes where the iteration starts, not its root (to rounding) nor the derivatives.
+
+    The derivative is the implicit function theorem's, dθ₁ = −(∂r/∂p · dp)/(∂r/∂θ₁) with r = F_z(θ₁) − W, as
+    ``jax.lax.custom_root`` with a scalar tangent solve would give it (and did, until jax 0.11, where a
+    ``custom_root`` under ``vmap`` can no longer be linearised from inside another ``custom_root``'s residual,
+    which is where the rover's step calls this: ``NotImplementedError`` from ``VmapOf`` in jax 0.11.2).
     """
     dtype = _common_dtype(soil_params, wheel_params, load, slip)
     soil_params, wheel_params = _cast(soil_params, dtype), _cast(wheel_params, dtype)
     load, slip = jnp.asarray(load, dtype), jnp.asarray(slip, dtype)
-
-    def residual(theta1):
-        return contact_forces(soil_params, wheel_params, theta1, slip).vertical_force - load
-
     start = _bekker_entry_angle(soil_params, wheel_params, load, slip)
     if guess is not None:
         guess = jnp.asarray(guess, dtype)
         start = jnp.where(jnp.isfinite(guess) & (guess > 0), jnp.minimum(guess, MAX_ENTRY_ANGLE), start)
-    return jax.lax.custom_root(residual, jax.lax.stop_gradient(start), _safeguarded_newton, _scalar_tangent_solve)
+    return _entry_angle_root(soil_params, wheel_params, load, slip, jax.lax.stop_gradient(start))
+
+
+def _vertical_residual(theta1, soil_params, wheel_params, load, slip):
+    """r(θ₁) = F_z(θ₁) − W [N] (increasing in θ₁), whose root is the entry angle."""
+    return contact_forces(soil_params, wheel_params, theta1, slip).vertical_force - load
+
+
+@jax.custom_jvp
+def _entry_angle_root(soil_params, wheel_params, load, slip, start):
+    """The root of :func:`_vertical_residual` from ``start`` by :func:`_safeguarded_newton` (not differentiated)."""
+    return _safeguarded_newton(lambda theta1: _vertical_residual(theta1, soil_params, wheel_params, load, slip), start)
+
+
+@_entry_angle_root.defjvp
+def _entry_angle_root_jvp(primals, tangents):
+    soil_params, wheel_params, load, slip, start = primals
+    theta1 = _entry_angle_root(soil_params, wheel_params, load, slip, start)
+    _, residual_dot = jax.jvp(lambda *p: _vertical_residual(theta1, *p), (soil_params, wheel_params, load, slip),
+                              tangents[:4])
+    slope = jax.jvp(lambda x: _vertical_residual(x, soil_params, wheel_params, load, slip), (theta1,),
+                    (jnp.ones_like(theta1),))[1]
+    # The start only chooses where the iteration begins: the root, and so its tangent, does not depend on it.
+    return theta1, -residual_dot / slope
 
 
 def wheel_forces(
