@@ -178,6 +178,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-numpy", action="store_true", help="skip the NumPy reference")
     parser.add_argument("--no-grad", action="store_true", help="skip the gradient pass")
     parser.add_argument(
+        "--numpy-max-batch",
+        metavar="N",
+        help=f"time the NumPy reference only at batches up to N, in [1, {MAX_BATCH}] (default: every batch; on a GPU "
+        "the NumPy rows of large batches take minutes on the host)",
+    )
+    parser.add_argument(
+        "--grad-max-batch",
+        metavar="N",
+        help=f"time the gradient only at batches up to N, in [1, {MAX_BATCH}] (default: every batch)",
+    )
+    parser.add_argument(
         "--dtype", choices=("float32", "float64"), default="float32", help="floating-point type (default float32)"
     )
     parser.add_argument(
@@ -205,6 +216,16 @@ class Settings:
     loops: tuple[str, ...] = LOOPS
     long: bool = True
     cpu_vector_width: int = 0
+    numpy_max_batch: int = MAX_BATCH
+    grad_max_batch: int = MAX_BATCH
+
+    def numpy_at(self, batch: int) -> bool:
+        """Whether the NumPy reference is timed at ``batch``."""
+        return self.numpy and batch <= self.numpy_max_batch
+
+    def grad_at(self, batch: int) -> bool:
+        """Whether the gradient is timed at ``batch``."""
+        return self.grad and batch <= self.grad_max_batch
 
 
 def _parse_int(text: Any, option: str, low: int, high: int) -> int:
@@ -232,6 +253,12 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     steps = (QUICK_STEPS if quick else DEFAULT_STEPS) if steps_value is None else _parse_int(
         steps_value, "--steps", 1, MAX_STEPS
     )
+    def optional_limit(name: str, option: str) -> int:
+        value = getattr(args, name, None)
+        return MAX_BATCH if value is None else _parse_int(value, option, 1, MAX_BATCH)
+
+    numpy_max_batch = optional_limit("numpy_max_batch", "--numpy-max-batch")
+    grad_max_batch = optional_limit("grad_max_batch", "--grad-max-batch")
     dtype = getattr(args, "dtype", None) or "float32"
     if dtype not in ("float32", "float64"):
         raise ConfigError(f"--dtype: expected float32 or float64, got {dtype!r}")
@@ -246,6 +273,8 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         loops=LOOPS if getattr(args, "loop", "all") in (None, "all") else (args.loop,),
         long=not getattr(args, "no_long", False) and not quick,
         cpu_vector_width=int(getattr(args, "cpu_vector_width", 0) or 0),
+        numpy_max_batch=numpy_max_batch,
+        grad_max_batch=grad_max_batch,
     )
 
 
@@ -717,6 +746,58 @@ def _measure_numpy(loop: str, rollout, params, initial_state, batch: int, steps:
     }
 
 
+def out_of_memory(error: BaseException) -> bool:
+    """Whether ``error`` is an allocation failure: XLA's RESOURCE_EXHAUSTED (a GPU's memory at a large batch, raised
+    by the compile or the call) or the host's ``MemoryError``."""
+    if isinstance(error, MemoryError):
+        return True
+    text = str(error)
+    return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
+
+
+class MemoryGuard:
+    """Runs one loop's measurements so that running out of memory ends a mode's batches instead of the bench.
+
+    :meth:`attempt` calls ``measure(...)``; if that fails with :func:`out_of_memory`, a row saying so
+    (``"error": "out of memory"`` and XLA's first line) is appended to ``rows``, and every later batch at least as
+    large is skipped for that implementation and mode (and, when the forward pass failed, for the gradient and the
+    NumPy reference too, which are timed next to it), each with a row saying why; ``progress(rows)`` after each
+    such row. Other errors propagate."""
+
+    def __init__(self, loop: str, rows: list[dict], log, progress=None):
+        self.loop, self.rows, self.log, self.progress = loop, rows, log, progress
+        self.failed_at: dict[tuple[str, str], int] = {}
+
+    def _row(self, impl: str, mode: str, batch: int, steps: int, error: str, detail: str) -> dict:
+        row = {"loop": self.loop, "impl": impl, "mode": mode, "batch": batch, "steps": steps, "devices": None,
+               "sharded": None, "seconds": None, "seconds_all": [], "cpu_s": None, "steps_per_s": None,
+               "compile_s": None, "first_call_s": None, "peak_mem_mb": None, "memory_source": None,
+               "error": error, "error_detail": detail}
+        self.rows.append(row)
+        if self.progress is not None:
+            self.progress(self.rows)
+        return row
+
+    def attempt(self, impl: str, mode: str, batch: int, steps: int, measure, *args, **kwargs):
+        """``measure(*args, **kwargs)``'s result, or None after appending the row that says why there is none."""
+        keys = [(impl, mode)] + ([("jax", "forward")] if (impl, mode) != ("jax", "forward") else [])
+        for key in keys:
+            if key in self.failed_at and batch >= self.failed_at[key]:
+                self._row(impl, mode, batch, steps, "skipped",
+                          f"{key[0]} {key[1]} ran out of memory at batch {self.failed_at[key]}")
+                return None
+        try:
+            return measure(*args, **kwargs)
+        except Exception as error:  # only allocation failures are kept as rows; the rest propagate
+            if not out_of_memory(error):
+                raise
+            detail = (str(error).strip().splitlines() or [type(error).__name__])[0][:300]
+            self.failed_at[(impl, mode)] = batch
+            self.log(f"{self.loop}: {impl} {mode} ran out of memory at batch {batch} ({detail}); larger batches skipped")
+            self._row(impl, mode, batch, steps, "out of memory", detail)
+            return None
+
+
 def measure_numpy_circle(built, batch: int, steps: int, dtype) -> dict:
     """Time the NumPy circle loop (:mod:`jaxtrack.bench_numpy_position`) at one batch size."""
     import numpy as np
@@ -731,9 +812,9 @@ def measure_numpy_circle(built, batch: int, steps: int, dtype) -> dict:
                           dtype=np.dtype(dtype))
 
 
-def run_circle(settings: Settings, log=None) -> tuple[list[dict], dict, dict]:
+def run_circle(settings: Settings, log=None, progress=None) -> tuple[list[dict], dict, dict]:
     """Rows of the full circle loop (JAX forward, gradient, NumPy), its long-rollout grad/fwd and its arithmetic
-    (:func:`circle_work`)."""
+    (:func:`circle_work`); ``progress(rows)`` after each batch."""
     import jax.numpy as jnp
 
     log = log or _log
@@ -741,6 +822,7 @@ def run_circle(settings: Settings, log=None) -> tuple[list[dict], dict, dict]:
     options = compiler_options(settings.cpu_vector_width)
     built = build_experiment(CIRCLE_CONFIG, settings.dtype)
     rows: list[dict] = []
+    guard = MemoryGuard("circle", rows, log, progress)
     for batch in settings.batches:
         friction = jnp.asarray(draw_friction(batch), dtype)
         keys, devices = _keys(batch)
@@ -749,34 +831,46 @@ def run_circle(settings: Settings, log=None) -> tuple[list[dict], dict, dict]:
 
             friction = engine.shard_batch(friction)
         log(f"circle: jax forward, batch {batch}, {settings.steps} steps")
-        forward, out = measure_function(
+        measured = guard.attempt(
+            "jax", "forward", batch, settings.steps, measure_function,
             circle_forward_function(built, settings.steps, devices > 1), (friction, keys), batch, settings.steps, devices,
             "forward", "circle", options,
         )
+        if measured is None:
+            continue
+        forward, out = measured
         forward["mean_final_x"] = float(jnp.mean(out.plant.pose[:, 0]))
+        del out, measured  # the final states of a large batch, before the gradient's compile
         group = [forward]
         rows.append(forward)
-        if settings.grad:
+        if settings.grad_at(batch):
             log(f"circle: jax grad, batch {batch}")
             gains = circle_gains(built.params.controller).astype(dtype)
-            grad, out = measure_function(
-                jax_value_and_grad(circle_loss_function(built, settings.steps, devices > 1)), (gains, friction, keys), batch,
-                settings.steps, devices, "grad", "circle", options,
+            measured = guard.attempt(
+                "jax", "grad", batch, settings.steps, measure_function,
+                jax_value_and_grad(circle_loss_function(built, settings.steps, devices > 1)), (gains, friction, keys),
+                batch, settings.steps, devices, "grad", "circle", options,
             )
-            _finish_grad_row(grad, out)
-            rows.append(grad)
-            group.append(grad)
-        if settings.numpy:
+            if measured is not None:
+                grad, out = measured
+                _finish_grad_row(grad, out)
+                rows.append(grad)
+                group.append(grad)
+        if settings.numpy_at(batch):
             log(f"circle: numpy forward, batch {batch}")
-            reference = measure_numpy_circle(built, batch, settings.steps, dtype)
-            rounds = 1 if reference["seconds"] > LONG_CALL_S else INTERLEAVED_ROUNDS
-            retime_interleaved([forward, reference] + group[1:], rounds)
-            forward["speedup_vs_numpy"] = forward["steps_per_s"] / reference["steps_per_s"]
-            rows.append(reference)
-        if settings.grad:
+            reference = guard.attempt("numpy", "forward", batch, settings.steps, measure_numpy_circle, built, batch,
+                                      settings.steps, dtype)
+            if reference is not None:
+                rounds = 1 if reference["seconds"] > LONG_CALL_S else INTERLEAVED_ROUNDS
+                retime_interleaved([forward, reference] + group[1:], rounds)
+                forward["speedup_vs_numpy"] = forward["steps_per_s"] / reference["steps_per_s"]
+                rows.append(reference)
+        if len(group) > 1:
             group[1]["grad_over_forward"] = group[1]["seconds"] / forward["seconds"]
         for row in rows:
             row.pop("_call", None)
+        if progress is not None:
+            progress(rows)
     long = {}
     if settings.long and settings.grad:
         steps = int(round(LONG_ROLLOUT_S / built.loop.control_period))
@@ -824,43 +918,61 @@ def measure_numpy_rover(built, batch: int, steps: int, dtype) -> dict:
                           substeps=built.loop.substeps, dtype=np.dtype(dtype))
 
 
-def run_rover(settings: Settings, log=None) -> list[dict]:
-    """Rows of the rover loop (JAX forward, gradient, NumPy)."""
+def run_rover(settings: Settings, log=None, progress=None) -> list[dict]:
+    """Rows of the rover loop (JAX forward, gradient, NumPy); ``progress(rows)`` after each batch."""
     import jax.numpy as jnp
 
     log = log or _log
     options = compiler_options(settings.cpu_vector_width)
     built = build_experiment(ROVER_CONFIG, settings.dtype)
-    rows = []
+    rows: list[dict] = []
+    guard = MemoryGuard("rover", rows, log, progress)
     for batch in settings.batches:
         keys, devices = _keys(batch)
         log(f"rover: jax forward, batch {batch}, {settings.steps} steps")
-        forward, out = measure_function(rover_forward_function(built, settings.steps, devices > 1), (keys,), batch, settings.steps,
-                                        devices, "forward", "rover", options)
+        measured = guard.attempt(
+            "jax", "forward", batch, settings.steps, measure_function,
+            rover_forward_function(built, settings.steps, devices > 1), (keys,), batch, settings.steps, devices,
+            "forward", "rover", options,
+        )
+        if measured is None:
+            continue
+        forward, out = measured
         forward["mean_final_x"] = float(jnp.mean(out.plant.pose[:, 0]))
+        del out, measured
         rows.append(forward)
         group = [forward]
-        if settings.grad:
+        if settings.grad_at(batch):
             log(f"rover: jax grad, batch {batch}")
             loss, gains = rover_loss_function(built, settings.steps, devices > 1)
-            grad, out = measure_function(jax_value_and_grad(loss), ([jnp.asarray(g) for g in gains], keys), batch,
-                                         settings.steps, devices, "grad", "rover", options)
-            _finish_grad_row(grad, out)
-            rows.append(grad)
-            group.append(grad)
-        if settings.numpy:
+            measured = guard.attempt(
+                "jax", "grad", batch, settings.steps, measure_function,
+                jax_value_and_grad(loss), ([jnp.asarray(g) for g in gains], keys), batch, settings.steps, devices,
+                "grad", "rover", options,
+            )
+            if measured is not None:
+                grad, out = measured
+                _finish_grad_row(grad, out)
+                rows.append(grad)
+                group.append(grad)
+        reference = None
+        if settings.numpy_at(batch):
             log(f"rover: numpy forward, batch {batch}")
-            reference = measure_numpy_rover(built, batch, settings.steps, jnp.dtype(settings.dtype))
+            reference = guard.attempt("numpy", "forward", batch, settings.steps, measure_numpy_rover, built, batch,
+                                      settings.steps, jnp.dtype(settings.dtype))
+        if reference is not None:
             rounds = 1 if reference["seconds"] > LONG_CALL_S else INTERLEAVED_ROUNDS
             retime_interleaved([forward, reference] + group[1:], rounds)
             forward["speedup_vs_numpy"] = forward["steps_per_s"] / reference["steps_per_s"]
             rows.append(reference)
-        elif settings.grad:
+        elif len(group) > 1:
             retime_interleaved(group, 1)
-        if settings.grad:
+        if len(group) > 1:
             group[1]["grad_over_forward"] = group[1]["seconds"] / forward["seconds"]
         for row in rows:
             row.pop("_call", None)
+        if progress is not None:
+            progress(rows)
     return rows
 
 
@@ -933,7 +1045,7 @@ def _format_table(rows: list[dict]) -> str:
                 fmt(row["compile_s"], ".2f"),
                 fmt(row["peak_mem_mb"], ".1f"),
                 fmt(row.get("grad_over_forward"), ".2f"),
-                fmt(row.get("speedup_vs_numpy"), ".1f") if "numpy" not in row else "numpy: " + row["numpy"],
+                row["error"] if row.get("error") else fmt(row.get("speedup_vs_numpy"), ".1f"),
             )
         )
     widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(header)]
@@ -984,8 +1096,10 @@ def retime_interleaved(rows: list[dict], rounds: int = INTERLEAVED_ROUNDS) -> No
                 row["steps_per_s"] = row["batch"] * row["steps"] / wall
 
 
-def run_bench(settings: Settings, log=_log) -> dict:
-    """Run every configuration of ``settings``; returns the report (the JSON document)."""
+def run_bench(settings: Settings, log=_log, progress=None) -> dict:
+    """Run every configuration of ``settings``; returns the report (the JSON document). ``progress(rows)``, if
+    given, is called with every row so far after each batch (``run`` writes them to ``--json`` as it goes, so that
+    a run stopped early, by a time limit say, leaves what it measured)."""
     import jax
 
     from jaxtrack.plants import tracked
@@ -1008,31 +1122,45 @@ def run_bench(settings: Settings, log=_log) -> dict:
         plant_state = tracked.rest_state(dtype=dtype)
         target = reference_end_point(params.controller, settings.steps)
         rows: list[dict] = []
+        guard = MemoryGuard("crawler", rows, log, progress)
         for batch in settings.batches if "crawler" in settings.loops else ():
             log(f"crawler: jax forward, batch {batch}, {settings.steps} steps")
-            forward = measure_jax(loop, params, plant_state, batch, settings.steps, dtype, "forward", options=options)
+            forward = guard.attempt("jax", "forward", batch, settings.steps, measure_jax, loop, params, plant_state,
+                                    batch, settings.steps, dtype, "forward", options=options)
+            if forward is None:
+                continue
             rows.append(forward)
-            if settings.grad:
+            grad = None
+            if settings.grad_at(batch):
                 log(f"crawler: jax grad, batch {batch}")
-                grad = measure_jax(loop, params, plant_state, batch, settings.steps, dtype, "grad", target, options)
-                rows.append(grad)
-            if settings.numpy:
+                grad = guard.attempt("jax", "grad", batch, settings.steps, measure_jax, loop, params, plant_state,
+                                     batch, settings.steps, dtype, "grad", target, options)
+                if grad is not None:
+                    rows.append(grad)
+            if settings.numpy_at(batch):
                 log(f"crawler: numpy forward, batch {batch}")
-                reference = measure_numpy(params, plant_state, batch, settings.steps, dtype)
-                retime_interleaved([forward, reference] + ([grad] if settings.grad else []))
-                forward["speedup_vs_numpy"] = forward["steps_per_s"] / reference["steps_per_s"]
-                rows.append(reference)
-            if settings.grad:
+                reference = guard.attempt("numpy", "forward", batch, settings.steps, measure_numpy, params,
+                                          plant_state, batch, settings.steps, dtype)
+                if reference is not None:
+                    retime_interleaved([forward, reference] + ([grad] if grad is not None else []))
+                    forward["speedup_vs_numpy"] = forward["steps_per_s"] / reference["steps_per_s"]
+                    rows.append(reference)
+            if grad is not None:
                 grad["grad_over_forward"] = grad["seconds"] / forward["seconds"]
             for row in rows:
                 row.pop("_call", None)
                 row.setdefault("loop", "crawler")
+            if progress is not None:
+                progress(rows)
         long_rollout, circle_work_estimate = {}, {}
         if "circle" in settings.loops:
-            circle_rows, long_rollout, circle_work_estimate = run_circle(settings, log)
+            done = list(rows)
+            circle_rows, long_rollout, circle_work_estimate = run_circle(
+                settings, log, None if progress is None else lambda new: progress(done + new))
             rows += circle_rows
         if "rover" in settings.loops:
-            rows += run_rover(settings, log)
+            done = list(rows)
+            rows += run_rover(settings, log, None if progress is None else lambda new: progress(done + new))
     finally:
         if settings.dtype == "float64" and not previous_x64:
             jax.config.update("jax_enable_x64", False)
@@ -1102,7 +1230,14 @@ def run(args: argparse.Namespace) -> int:
         directory = os.path.dirname(os.path.abspath(settings.json_path))
         if not os.path.isdir(directory):
             raise ConfigError(f"--json: directory {directory!r} does not exist")
-    report = run_bench(settings)
+    progress = None
+    if settings.json_path:
+        def progress(rows):
+            results = [{key: value for key, value in row.items() if not key.startswith("_")} for row in rows]
+            _write_json(settings.json_path, {"partial": True, "machine": machine_info(),
+                                             "config": dataclasses.asdict(settings), "results": results})
+
+    report = run_bench(settings, progress=progress)
     machine = report["machine"]
     busy = machine.get("cpu_busy_before_start")
     print(
@@ -1139,12 +1274,23 @@ def run(args: argparse.Namespace) -> int:
         if target["value"] is not None:
             print(f"target {name}: {target['value']:,.2f} vs {target['target']:,g}: {'met' if target['met'] else 'NOT met'}")
     print(f"total {report['total_s']:.0f} s")
+    failed = [row for row in report["results"] if row.get("error")]
+    for row in failed:
+        print(f"{row['loop']} {row['impl']} {row['mode']} at batch {row['batch']}: {row['error']} ({row['error_detail']})")
     if settings.json_path:
-        with open(settings.json_path, "w", encoding="utf-8") as handle:
-            json.dump(report, handle, indent=2)
-            handle.write("\n")
+        _write_json(settings.json_path, report)
         print(f"wrote {settings.json_path}")
     return 0
+
+
+def _write_json(path: str, document: dict) -> None:
+    """Write ``document`` to ``path`` through a temporary file and a rename, so that a reader (or a run killed
+    mid-write) never sees half a file."""
+    temporary = f"{path}.tmp"
+    with open(temporary, "w", encoding="utf-8") as handle:
+        json.dump(document, handle, indent=2)
+        handle.write("\n")
+    os.replace(temporary, path)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -140,6 +140,8 @@ def _args(**kwargs):
         (dict(steps="0"), "--steps"),
         (dict(steps="-5"), "--steps"),
         (dict(steps="ten"), "--steps"),
+        (dict(numpy_max_batch="0"), "--numpy-max-batch"),
+        (dict(grad_max_batch="x"), "--grad-max-batch"),
     ],
 )
 def test_bad_options_raise_config_error(options, option):
@@ -191,6 +193,51 @@ def test_run_writes_json(tmp_path, capsys, monkeypatch):
     assert rows[0]["compile_s"] > 0
     # The JAX and NumPy loops drove the same distance (noise changes it by far less than 1 %).
     np.testing.assert_allclose(rows[3]["mean_final_x"], rows[5]["mean_final_x"], rtol=1e-2)
+
+
+def test_running_out_of_memory_ends_a_modes_batches_and_the_json_is_written_as_it_goes(tmp_path, capsys,
+                                                                                        monkeypatch):
+    """A large batch on a GPU can exhaust its memory (XLA's RESOURCE_EXHAUSTED, at the compile or the call): the
+    bench keeps a row saying so, skips that mode's larger batches (and, after the forward pass, the rest of the
+    batch) with a row saying why, and goes on; ``--json`` holds every row so far after each batch and failure. Any other
+    error propagates. The failures are injected; batch 1's forward and NumPy rows are real."""
+    monkeypatch.setattr(bench, "MIN_TIMED_S", 0.0)
+    real_measure = bench.measure_jax
+
+    def measure(loop, params, plant_state, batch, steps, dtype, mode, *args, **kwargs):
+        if (mode, batch) in (("grad", 1), ("forward", 2)):
+            raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 81.2GiB.\nmore detail")
+        assert (mode, batch) == ("forward", 1), "a skipped batch was measured"
+        return real_measure(loop, params, plant_state, batch, steps, dtype, mode, *args, **kwargs)
+
+    written = []
+    real_write = bench._write_json
+    monkeypatch.setattr(bench, "measure_jax", measure)
+    monkeypatch.setattr(bench, "_write_json", lambda path, document: (written.append(document),
+                                                                       real_write(path, document)))
+    path = tmp_path / "bench.json"
+    args = _args(batches="1,2,3", steps=2, json=path, loop="crawler", numpy_max_batch=1)
+    assert bench.run(args) == 0
+    out = capsys.readouterr().out
+    rows = json.loads(path.read_text())["results"]
+    assert [(r["impl"], r["mode"], r["batch"], r.get("error")) for r in rows] == [
+        ("jax", "forward", 1, None), ("jax", "grad", 1, "out of memory"), ("numpy", "forward", 1, None),
+        ("jax", "forward", 2, "out of memory"), ("jax", "forward", 3, "skipped"),
+    ]
+    assert rows[0]["steps_per_s"] > 0 and rows[2]["steps_per_s"] > 0 and rows[0]["speedup_vs_numpy"] > 0
+    assert rows[1]["error_detail"] == "RESOURCE_EXHAUSTED: Out of memory while trying to allocate 81.2GiB."
+    assert rows[4]["error_detail"] == "jax forward ran out of memory at batch 2" and rows[4]["steps_per_s"] is None
+    assert "out of memory" in out and "crawler jax forward at batch 3: skipped" in out
+    # a partial document after each failure row and each batch, then the report
+    assert [len(d["results"]) for d in written[:-1]] == [2, 3, 4, 5] and all(d["partial"] for d in written[:-1])
+    assert "partial" not in written[-1] and not (tmp_path / "bench.json.tmp").exists()
+
+    def broken(*args, **kwargs):
+        raise ValueError("not a memory problem")
+
+    monkeypatch.setattr(bench, "measure_jax", broken)
+    with pytest.raises(ValueError, match="not a memory problem"):
+        bench.run(_args(batches="1", steps=2, loop="crawler", no_numpy=True))
 
 
 def test_cpu_vector_width_reaches_the_compiler_and_the_report(tmp_path, capsys, monkeypatch):
