@@ -101,6 +101,11 @@ compile_s = ``jit(...).lower(...)`` + ``.compile()`` wall time. peak_mem_MB: for
 ``compiled.memory_analysis()`` of the executable, arguments + outputs + temporaries − aliased, summed over the
 devices it runs on; for NumPy, the ``tracemalloc`` peak of a short rollout at that batch (NumPy reports its array
 allocations to tracemalloc). The process's peak RSS is reported in the JSON's ``machine`` section as well.
+
+Large batches (a GPU up to 1,048,576 rollouts): a measurement that runs out of memory is a row with ``"error":
+"out of memory"`` and every larger batch of that mode a ``"skipped"`` row (:class:`MemoryGuard`), not the end of the
+run; ``--numpy-max-batch`` and ``--grad-max-batch`` bound the NumPy reference and the gradient; ``--json`` is
+rewritten after each batch (``"partial": true`` until the report is complete).
 """
 
 from __future__ import annotations
