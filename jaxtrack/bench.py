@@ -803,6 +803,16 @@ class MemoryGuard:
             return None
 
 
+def _against_numpy(group: list[dict], reference: dict, rows: list[dict]) -> None:
+    """Time ``group`` (the JAX forward row, then the gradient's if any) and the NumPy ``reference`` again in
+    alternation, set the forward row's ``speedup_vs_numpy`` and append the reference to ``rows``."""
+    forward = group[0]
+    rounds = 1 if reference["seconds"] > LONG_CALL_S else INTERLEAVED_ROUNDS
+    retime_interleaved([forward, reference] + group[1:], rounds)
+    forward["speedup_vs_numpy"] = forward["steps_per_s"] / reference["steps_per_s"]
+    rows.append(reference)
+
+
 def measure_numpy_circle(built, batch: int, steps: int, dtype) -> dict:
     """Time the NumPy circle loop (:mod:`jaxtrack.bench_numpy_position`) at one batch size."""
     import numpy as np
@@ -866,10 +876,7 @@ def run_circle(settings: Settings, log=None, progress=None) -> tuple[list[dict],
             reference = guard.attempt("numpy", "forward", batch, settings.steps, measure_numpy_circle, built, batch,
                                       settings.steps, dtype)
             if reference is not None:
-                rounds = 1 if reference["seconds"] > LONG_CALL_S else INTERLEAVED_ROUNDS
-                retime_interleaved([forward, reference] + group[1:], rounds)
-                forward["speedup_vs_numpy"] = forward["steps_per_s"] / reference["steps_per_s"]
-                rows.append(reference)
+                _against_numpy(group, reference, rows)
         if len(group) > 1:
             group[1]["grad_over_forward"] = group[1]["seconds"] / forward["seconds"]
         for row in rows:
@@ -966,10 +973,7 @@ def run_rover(settings: Settings, log=None, progress=None) -> list[dict]:
             reference = guard.attempt("numpy", "forward", batch, settings.steps, measure_numpy_rover, built, batch,
                                       settings.steps, jnp.dtype(settings.dtype))
         if reference is not None:
-            rounds = 1 if reference["seconds"] > LONG_CALL_S else INTERLEAVED_ROUNDS
-            retime_interleaved([forward, reference] + group[1:], rounds)
-            forward["speedup_vs_numpy"] = forward["steps_per_s"] / reference["steps_per_s"]
-            rows.append(reference)
+            _against_numpy(group, reference, rows)
         elif len(group) > 1:
             retime_interleaved(group, 1)
         if len(group) > 1:
