@@ -465,7 +465,8 @@ def entry_angle(soil_params: SoilParams, wheel_params: WheelParams, load, slip, 
     The derivative is the implicit function theorem's, dθ₁ = −(∂r/∂p · dp)/(∂r/∂θ₁) with r = F_z(θ₁) − W, as
     ``jax.lax.custom_root`` with a scalar tangent solve would give it (and did, until jax 0.11, where a
     ``custom_root`` under ``vmap`` can no longer be linearised from inside another ``custom_root``'s residual,
-    which is where the rover's step calls this: ``NotImplementedError`` from ``VmapOf`` in jax 0.11.2).
+    which is where the rover's step calls this: jax 0.11.2 refuses it, its ``VmapOf`` primitive having no
+    linearize rule).
     """
     dtype = _common_dtype(soil_params, wheel_params, load, slip)
     soil_params, wheel_params = _cast(soil_params, dtype), _cast(wheel_params, dtype)
