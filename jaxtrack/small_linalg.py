@@ -28,7 +28,16 @@ def solve(matrix, rhs):
     n = rhs.shape[0]
     if matrix.shape != (n, n):
         raise ValueError(f"solve: matrix shape {matrix.shape} does not match rhs shape {rhs.shape}")
-    rows = [[matrix[i, j] for j in range(n)] + [rhs[i]] for i in range(n)]
+    solution = _eliminate([[matrix[i, j] for j in range(n)] for i in range(n)], [[rhs[i]] for i in range(n)])
+    return jnp.stack([row[0] for row in solution])
+
+
+def _eliminate(matrix_rows, rhs_rows):
+    """The elimination of :func:`solve` on scalars: ``matrix_rows`` n lists of n scalars, ``rhs_rows`` n lists of m
+    scalars (m right-hand sides); returns the solution as n lists of m scalars."""
+    n = len(matrix_rows)
+    m = len(rhs_rows[0])
+    rows = [list(matrix_rows[i]) + list(rhs_rows[i]) for i in range(n)]
     for k in range(n):
         for i in range(k + 1, n):
             swap = jnp.abs(rows[i][k]) > jnp.abs(rows[k][k])
@@ -42,10 +51,62 @@ def solve(matrix, rhs):
             rows[i] = rows[i][:k + 1] + [a - factor * b for a, b in zip(rows[i][k + 1:], rows[k][k + 1:])]
     solution = [None] * n
     for k in reversed(range(n)):
-        total = rows[k][n]
-        for j in range(k + 1, n):
-            total = total - rows[k][j] * solution[j]
-        solution[k] = total / rows[k][k]
+        entries = []
+        for c in range(m):
+            total = rows[k][n + c]
+            for j in range(k + 1, n):
+                total = total - rows[k][j] * solution[j][c]
+            entries.append(total / rows[k][k])
+        solution[k] = entries
+    return solution
+
+
+def solve_bordered(matrix, rhs, border, blocks):
+    """x (n,) with ``matrix`` (n, n) · x = ``rhs`` (n,) for a bordered block-diagonal (arrowhead) matrix, by
+    eliminating the blocks first (block Gaussian elimination, the Schur complement on the border).
+
+    ``border`` and ``blocks`` (sequences of index sequences) partition 0..n−1; the blocks may couple to the border
+    (rows and columns) but not to each other: ``matrix[blocks[i], blocks[j]]`` must be 0 for i ≠ j. Those entries are
+    not read, so the caller must know the structure. With B the border, A_i a block and C_i, D_i their couplings::
+
+        x_i = A_i⁻¹ (r_i − C_i x_B),   (M_BB − Σ_i D_i A_i⁻¹ C_i) x_B = r_B − Σ_i D_i A_i⁻¹ r_i
+
+    Each A_i and the Schur complement are solved by :func:`_eliminate` (partial pivoting within each); pivoting does
+    not cross a block, so this is as accurate as :func:`solve` where the blocks are well conditioned (for the rover's
+    step matrix I − h ∂f/∂z each wheel's 2×2 block has determinant ≥ 1 where its soil torque does not fall with its
+    spin: :mod:`jaxtrack.plants.rover`). A singular block gives Inf/NaN.
+    """
+    n = rhs.shape[0]
+    if matrix.shape != (n, n):
+        raise ValueError(f"solve_bordered: matrix shape {matrix.shape} does not match rhs shape {rhs.shape}")
+    border = [int(i) for i in border]
+    blocks = [[int(i) for i in block] for block in blocks]
+    indices = sorted(border + [i for block in blocks for i in block])
+    if indices != list(range(n)):
+        raise ValueError(f"solve_bordered: border {border} and blocks {blocks} must partition 0..{n - 1}")
+    schur = [[matrix[a, c] for c in border] for a in border]
+    reduced = [rhs[a] for a in border]
+    eliminated = []
+    for block in blocks:
+        # [A_i⁻¹ C_i | A_i⁻¹ r_i], one row per block index.
+        solved = _eliminate([[matrix[i, j] for j in block] for i in block],
+                            [[matrix[i, c] for c in border] + [rhs[i]] for i in block])
+        eliminated.append(solved)
+        for a_row, a in enumerate(border):
+            for i_row, i in enumerate(block):
+                coupling = matrix[a, i]
+                schur[a_row] = [s - coupling * g for s, g in zip(schur[a_row], solved[i_row][:-1])]
+                reduced[a_row] = reduced[a_row] - coupling * solved[i_row][-1]
+    border_solution = [row[0] for row in _eliminate(schur, [[r] for r in reduced])]
+    solution = [None] * n
+    for a_row, a in enumerate(border):
+        solution[a] = border_solution[a_row]
+    for block, solved in zip(blocks, eliminated):
+        for i_row, i in enumerate(block):
+            total = solved[i_row][-1]
+            for c_row in range(len(border)):
+                total = total - solved[i_row][c_row] * border_solution[c_row]
+            solution[i] = total
     return jnp.stack(solution)
 
 

@@ -370,6 +370,38 @@ def test_stalled_step_converges_to_the_backward_euler_root():
     assert abs(float(new.body_velocity[0]) - 1.983e-3) < 1e-6
 
 
+def test_step_matrix_is_bordered_block_diagonal_and_its_solve_matches_lapack():
+    """rover._solve_step_matrix eliminates each wheel's (ω_i, ξ_i) block first and never reads the entries between
+    two wheels' blocks: they must be exactly 0 in the step matrix I − h ∂f/∂z of ``_linearise_step`` (the Newton
+    solve's) and in its transpose (the reverse-mode tangent solve's). Checked where the motors run linear, where
+    they saturate (a command step of +5 rad/s; the PI's integration held), on the stalled climb inside the
+    travel-direction blend and with the lateral slip relaxing (σ > 0); each solve against LAPACK within the dense
+    elimination's conditioning bound (tests/test_small_linalg.py), each wheel block's determinant ≥ 1 (the
+    docstring's claim, where the soil torque does not fall with the spin)."""
+    saturating = climbing_turn()
+    saturating = saturating[:2] + (saturating[2]._replace(wheel_speed=saturating[2].wheel_speed + 5.0),)
+    blocks = rover._WHEEL_BLOCKS
+    rng = np.random.default_rng(4)
+    for params, state, control in (climbing_turn(), saturating, stalled_climb(), relaxing_turn()):
+        for dt in (2e-3, 5e-3):
+            _, frozen = rover._steering_and_frozen(params, state, control, jnp.asarray(dt))
+            fast = rover._fast_vector(state)
+            point = fast + jnp.asarray(rng.normal(scale=1e-3, size=9))
+            matrix = np.asarray(rover._linearise_step(params, frozen, fast, jnp.asarray(dt), point)[1])
+            for i, rows in enumerate(blocks):
+                determinant = np.linalg.det(matrix[np.ix_(rows, rows)])
+                assert determinant >= 1.0, (i, determinant)
+                for j, cols in enumerate(blocks):
+                    if i != j:
+                        assert np.all(matrix[np.ix_(rows, cols)] == 0.0), (i, j)
+            for system in (matrix, matrix.T):
+                rhs = rng.normal(size=9)
+                reference = np.linalg.solve(system, rhs)
+                ours = np.asarray(rover._solve_step_matrix(jnp.asarray(system), jnp.asarray(rhs)))
+                bound = 16 * np.linalg.cond(system) * np.finfo(np.float64).eps * np.max(np.abs(reference))
+                assert np.max(np.abs(ours - reference)) <= bound
+
+
 # --------------------------------------------------------------------------------------------------------------
 # Lateral slip relaxation (RoverParams.lateral_relaxation_length σ > 0; module docstring, Lateral slip at low speed)
 

@@ -57,6 +57,61 @@ def test_solve_derivative_and_batching():
         small_linalg.solve(matrices[0], rhs[0][:3])
 
 
+def test_solve_bordered_matches_lapack_within_the_conditioning_bound():
+    # Bordered block-diagonal systems (border of 3, three 2×2 blocks, as the rover's step matrix), in random
+    # orders of the indices: the same bound as the dense elimination above (measured worst 0.83 of it without the
+    # factor 16); the inter-block entries are set to garbage that the solve must not read.
+    rng = np.random.default_rng(2)
+    for trial in range(100):
+        permutation = rng.permutation(9)
+        border, blocks = permutation[:3], (permutation[3:5], permutation[5:7], permutation[7:9])
+        a = rng.normal(size=(9, 9)) + 2.0 * np.eye(9)
+        for i, rows in enumerate(blocks):
+            for j, cols in enumerate(blocks):
+                if i != j:
+                    a[np.ix_(rows, cols)] = 0.0
+        b = rng.normal(size=9)
+        reference = np.linalg.solve(a, b)
+        garbage = a.copy()
+        for i, rows in enumerate(blocks):
+            for j, cols in enumerate(blocks):
+                if i != j:
+                    garbage[np.ix_(rows, cols)] = np.nan
+        x = np.asarray(small_linalg.solve_bordered(jnp.asarray(garbage, F64), jnp.asarray(b, F64), border, blocks))
+        bound = 16 * np.linalg.cond(a) * np.finfo(np.float64).eps * np.max(np.abs(reference))
+        assert np.max(np.abs(x - reference)) <= bound, trial
+    # A block with a zero leading entry needs its own pivoting (within the block).
+    a = np.eye(5)
+    a[3:5, 3:5] = [[0.0, 1.0], [1.0, 0.5]]
+    a[0, 3], a[4, 1] = 0.3, -0.2
+    b = np.arange(1.0, 6.0)
+    x = small_linalg.solve_bordered(jnp.asarray(a, F64), jnp.asarray(b, F64), (0, 1, 2), ((3, 4),))
+    np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="partition"):
+        small_linalg.solve_bordered(jnp.eye(4), jnp.ones(4), (0, 1), ((2,), (2, 3)))
+    with pytest.raises(ValueError, match="does not match"):
+        small_linalg.solve_bordered(jnp.eye(4), jnp.ones(3), (0,), ((1, 2),))
+
+
+def test_solve_bordered_derivative():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(5, 5)) + 3 * np.eye(5)
+    a[1, 3] = a[1, 4] = a[3, 1] = a[4, 1] = 0.0  # blocks (1,) and (3, 4) do not couple
+    a, b = jnp.asarray(a, F64), jnp.asarray(rng.normal(size=5), F64)
+
+    def ours(matrix, rhs):
+        return small_linalg.solve_bordered(matrix, rhs, (0, 2), ((1,), (3, 4)))
+
+    mask = (a != 0.0).astype(F64)
+
+    def lapack(matrix, rhs):  # the solve of the structured matrix: no dependence on the entries not read
+        return jnp.linalg.solve(matrix * mask, rhs)
+
+    for argnum in (0, 1):
+        np.testing.assert_allclose(jax.jacfwd(ours, argnums=argnum)(a, b),
+                                   jax.jacfwd(lapack, argnums=argnum)(a, b), rtol=0, atol=1e-12)
+
+
 def test_inverse2():
     m = jnp.asarray([[0.025, 0.025], [0.2083, -0.2083]], F64)
     np.testing.assert_allclose(small_linalg.inverse2(m), np.linalg.inv(np.asarray(m)), rtol=1e-15, atol=0)

@@ -852,7 +852,7 @@ def _newton(linearise, guess) -> _NewtonCarry:
 
     def evaluate(point, entry_guess):
         value, jacobian, contact, contact_jacobian, entry = linearise(point, entry_guess)
-        direction = -small_linalg.solve(jacobian, value)
+        direction = -_solve_step_matrix(jacobian, value)
         next_contact = jax.tree.map(lambda c, j: c + j @ direction, contact, contact_jacobian)
         return jnp.sum((value / scale) ** 2), direction, contact, next_contact, entry
 
@@ -917,10 +917,36 @@ def _newton(linearise, guess) -> _NewtonCarry:
     return final._replace(point=point, contact=contact)
 
 
+# The step matrix I − h ∂f/∂z is bordered block-diagonal: wheel i's spin ω_i and motor integral ξ_i (the 2×2 block
+# (3 + i, 6 + i)) depend on the body velocities (u, v, ω_z) and on each other, not on another wheel's (the motor PI
+# reads its own wheel; the soil forces depend on the wheel's own (ω, V_x, V_y)), and the body velocities depend on
+# every wheel's spin through its forces. So the (ω_i, ξ_i) are eliminated first, then the 3×3 Schur complement on
+# (u, v, ω_z) (small_linalg.solve_bordered). The same holds for the transposed matrix of the reverse-mode solve.
+_BODY_STATES = (0, 1, 2)
+_WHEEL_BLOCKS = tuple((3 + wheel, 6 + wheel) for wheel in range(3))
+
+
+def _solve_step_matrix(matrix, rhs):
+    """x (9,) with the step matrix (9, 9) · x = rhs (9,), or its transpose, by the bordered block-diagonal
+    elimination of :func:`jaxtrack.small_linalg.solve_bordered`: border (u, v, ω_z), one 2×2 block (ω_i, ξ_i) per
+    wheel (the comment above says why the blocks do not couple; ``tests/test_rover.py`` checks the Jacobian's
+    inter-wheel entries are exactly 0). Wheel i's block is [[1 + h (K_p + ∂T_i/∂ω_i)/I_w, −h K_i/I_w], [h, 1]]
+    (K_p, K_i → 0 while the motor saturates; the second row's h → 0 while its integration is held), of determinant
+    ≥ 1 wherever the soil torque does not fall as the wheel spins faster, so its elimination needs no pivoting
+    across blocks. Until 2026-12-18 this was the dense 9×9 elimination with partial pivoting
+    (:func:`jaxtrack.small_linalg.solve`: ~550 selects of row swaps and ~320 multiply-adds per solve, against ~60
+    and ~160 here); the run time is the same (the wheel–soil model dominates), the compiles are shorter (bench
+    rover forward at batch 1024: 21.4 → 16.0–16.4 s; the float64 gradient and forward-mode test of
+    ``tests/test_tune_rover.py``: 120 → 94 s), and the states agree to rounding (Task 1's float32 metrics to
+    1.1e-6 relative)."""
+    return small_linalg.solve_bordered(matrix, rhs, _BODY_STATES, _WHEEL_BLOCKS)
+
+
 def _dense_tangent_solve(linear, rhs):
-    """Solve linear(x) = rhs for the 9 fast states with the dense matrix I − h ∂f/∂z at the root (written-out
-    elimination, :func:`jaxtrack.small_linalg.solve`: LAPACK's batched solve deadlocks over several host devices)."""
-    return small_linalg.solve(jax.jacfwd(linear)(jnp.zeros_like(rhs)), rhs)
+    """Solve linear(x) = rhs for the 9 fast states with the matrix of ``linear`` (I − h ∂f/∂z at the root, or its
+    transpose for reverse mode) by :func:`_solve_step_matrix` (written out in scalars: LAPACK's batched solve
+    deadlocks over several host devices)."""
+    return _solve_step_matrix(jax.jacfwd(linear)(jnp.zeros_like(rhs)), rhs)
 
 
 @jax.custom_jvp
