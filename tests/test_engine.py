@@ -3,6 +3,7 @@ rollouts, jit vs eager, no retracing, gradients through the closed loop against 
 mode, and the loop's evaluation order. Float64 (conftest) unless a test says float32."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -116,33 +117,46 @@ def friction_batch(dtype):
     return base, batched, axes
 
 
+def single_friction_rollouts(dtype, keys):
+    """Each friction of the batch run alone (``rollout_jit``), 200 steps, with its key."""
+    base = loop_params(dtype)
+    rest = tracked.rest_state(dtype=dtype)
+    return [engine.rollout_jit(make_loop(), base._replace(plant=base.plant._replace(friction=jnp.asarray(f, dtype))),
+                               rest, keys[i], 200) for i, f in enumerate(FRICTIONS)]
+
+
+@functools.cache
+def single_friction_rollouts_float64():
+    return single_friction_rollouts(F64, jax.random.split(jax.random.PRNGKey(0), len(FRICTIONS)))
+
+
 def test_batch_rollout_over_friction_and_keys_matches_single_rollouts_float64():
     base, batched, axes = friction_batch(F64)
     keys = jax.random.split(jax.random.PRNGKey(0), len(FRICTIONS))
     rest = tracked.rest_state(dtype=F64)
     final, record = engine.batch_rollout_jit(make_loop(), batched, rest, keys, 200, params_axes=axes, state_axes=None)
     assert record.plant.pose.shape == (len(FRICTIONS), 200, 3)
-    for i, friction in enumerate(FRICTIONS):
-        alone = engine.rollout_jit(
-            make_loop(),
-            base._replace(plant=base.plant._replace(friction=jnp.asarray(friction, F64))),
-            rest,
-            keys[i],
-            200,
-        )
+    for i, alone in enumerate(single_friction_rollouts_float64()):
         assert_trees_close((final, record), alone, i, 1e-12, context=f"rollout {i}: ")  # measured 1.6e-14
     # The rollouts really differ (friction and noise), so the comparison is not trivially satisfied.
     assert not np.allclose(np.asarray(record.measurement.gyro[0]), np.asarray(record.measurement.gyro[1]))
     assert not np.allclose(np.asarray(record.output.slip_ratio[0]), np.asarray(record.output.slip_ratio[3]))
 
 
-# Float32. Under vmap XLA reassociates some float32 arithmetic, so batched and single rollouts differ by rounding.
-# The state trajectory, controls and sensors agree to 1e-6 relative (measured ≤ 6.6e-7). Three derived outputs
-# are ill-conditioned by construction and get the tolerance their conditioning allows: the specific force (and the
+# Float32. Under vmap XLA reassociates some float32 arithmetic, so batched and single rollouts differ by rounding,
+# accumulated over the 1,200 implicit sub-steps. The yardstick is the loop's own float32 accuracy, measured here:
+# the largest deviation of the single float32 rollouts' plant states from the float64 ones (relative to each leaf's
+# largest value; the sensors' noise draws differ between the dtypes, the plant's trajectory does not depend on them
+# over this horizon). Measured 4.8e-6 with jax 0.10.2 and 4.0e-6 with 0.12.1; the batched rollouts then agree with
+# the single ones to 8e-8 (0.10.2: the plant states bitwise, the gyro's bias walk to 8e-8) and 1.7e-6 (0.12.1: the
+# slip ratio and driving force, whose relative error is the speeds' amplified by (|v_c| + |v_g|)/|v_c − v_g| ≈ 2/λ;
+# the states 1.5e-6). Until 2026-12-18 the tolerance was a bare 1e-6 set from one measurement with an earlier
+# version of the loop, which 0.12.1's different reassociation exceeded. Three derived outputs are
+# ill-conditioned by construction and get the tolerance their conditioning allows: the specific force (and the
 # accelerometer reading it) is the difference quotient (ν⁺ − ν)/h over a 0.5 ms sub-step, which turns one rounding
 # of |ν| ≈ 0.2 m/s into |ν| eps/h ≈ 5e-5 m/s², i.e. up to ~2e-4 of its 0.2 m/s² scale; the lateral force is
-# μ_t m g · tanh(·/v_s) with v_s = 0.01 m/s, which amplifies velocity rounding by |ν|/v_s ≈ 20. Measured: 1.5e-5,
-# 1.4e-5 and 1.0e-5; allowed 1e-4.
+# μ_t m g · tanh(·/v_s) with v_s = 0.01 m/s, which amplifies velocity rounding by |ν|/v_s ≈ 20. Measured: ≤ 8e-8
+# (0.10.2), 4.3e-5, 2.7e-5 and 9.6e-6 (0.12.1); allowed 1e-4.
 FLOAT32_DERIVED = {"output.specific_force": 1e-4, ".measurement.accel": 1e-4, "output.lateral_force": 1e-4}
 
 
@@ -152,13 +166,18 @@ def test_batch_rollout_over_friction_and_keys_matches_single_rollouts_float32():
     rest = tracked.rest_state(dtype=jnp.float32)
     final, record = engine.batch_rollout_jit(make_loop(), batched, rest, keys, 200, params_axes=axes, state_axes=None)
     assert record.plant.pose.dtype == jnp.float32
-    for i, friction in enumerate(FRICTIONS):
-        single_params = base._replace(plant=base.plant._replace(friction=jnp.asarray(friction, jnp.float32)))
-        alone = engine.rollout_jit(make_loop(), single_params, rest, keys[i], 200)
+    singles = single_friction_rollouts(jnp.float32, keys)
+    accuracy = 0.0
+    for alone, exact in zip(singles, single_friction_rollouts_float64()):
+        for got, want in zip(jax.tree.leaves(alone[1].plant), jax.tree.leaves(exact[1].plant)):
+            scale = max(float(np.max(np.abs(want))), 1e-3)
+            accuracy = max(accuracy, float(np.max(np.abs(np.asarray(got, np.float64) - np.asarray(want)))) / scale)
+    assert accuracy < 1e-5, accuracy  # the yardstick is float32 rounding (a few dozen ulps), not another trajectory
+    for i, alone in enumerate(singles):
         np.testing.assert_array_equal(
             np.asarray(record.measurement.encoder_angle[i]), np.asarray(alone[1].measurement.encoder_angle)
         )
-        assert_trees_close((final, record), alone, i, 1e-6, context=f"rollout {i}: ", rtol_by_leaf=FLOAT32_DERIVED)
+        assert_trees_close((final, record), alone, i, accuracy, context=f"rollout {i}: ", rtol_by_leaf=FLOAT32_DERIVED)
 
 
 def test_batch_over_initial_state_leaf_controller_leaf_and_key():
@@ -488,13 +507,25 @@ def _sharded_and_sliced(dtype, num_steps):
 
 
 def test_sharded_batch_rollout_is_each_devices_slice_run_alone_bitwise_float32():
-    # Float32, where any change of the compiled arithmetic shows in the last bits: each device runs exactly the
-    # program batch_rollout compiles for its slice.
+    # Float32, where any change of the compiled arithmetic shows in the last bits: each device runs the program
+    # batch_rollout compiles for its slice. Bitwise for every entry of at least one float32 ulp of its leaf's scale
+    # (the largest magnitude, at least 1e-3 in SI units). Below that are quantities that are exactly 0 in exact
+    # arithmetic (the lateral velocity, yaw rate and lateral force of this straight drive: 1e-24 to 4e-13) and hold
+    # rounding residue, whose bits depend on how XLA contracts and orders the operations that cancel: with jax 0.10.2
+    # and 0.11.2 they are bitwise equal too; with 0.12.1, 3 to 420 entries per leaf of such residue differ (the
+    # largest 4.1e-13 m/s of a 0.056 m/s velocity leaf) while every entry above the ulp stays bitwise equal.
     sharded, sliced = _sharded_and_sliced(jnp.float32, 100)
-    leaves, expected = jax.tree.leaves(sharded), jax.tree.leaves(sliced)
+    leaves, expected = tree_flatten_with_path(sharded)[0], jax.tree.leaves(sliced)
     assert len(leaves) == len(expected)
-    for got, want in zip(leaves, expected):
-        np.testing.assert_array_equal(np.asarray(got), want)
+    for (path, got), want in zip(leaves, expected):
+        got = np.asarray(got)
+        if got.dtype.kind != "f":
+            np.testing.assert_array_equal(got, want, err_msg=keystr(path))
+            continue
+        ulp = np.finfo(np.float32).eps * max(float(np.max(np.abs(want), initial=0.0)), 1e-3)
+        residue = (np.abs(got) < ulp) & (np.abs(want) < ulp)
+        np.testing.assert_array_equal(np.where(residue, 0.0, got), np.where(residue, 0.0, want), err_msg=keystr(path))
+        assert np.all(np.abs(got - want) < ulp), keystr(path)
     # Not trivially equal: the rollouts differ from each other.
     assert not np.allclose(np.asarray(sharded[0].plant.pose[0]), np.asarray(sharded[0].plant.pose[-1]))
 
