@@ -17,8 +17,11 @@ One plant sub-step of length h (:func:`plant_step`, :func:`jaxtrack.plants.rover
 2. fast states z = (u, v, ω_z, ω_0..2, ξ_0..2): backward Euler z⁺ = z + h f(z⁺) by Newton's method from z⁺ = z
    (:func:`_newton`): each trip linearises at one trial point — the residual r = z − z₀ − h f(z), its exact
    Jacobian I − h ∂f/∂z and the step contact with its Jacobian (:func:`_linearise`) — and takes the correction
-   −(I − h ∂f/∂z)⁻¹ r; a trial is accepted when the merit Σ(r/tol)² fell by the Armijo factor (1 − 2e-4 λ) (the next
-   trial then at length min(``STEP_LENGTH_GROWTH`` λ, 1)), otherwise λ shrinks to the minimiser of the interpolating
+   −(I − h ∂f/∂z)⁻¹ r (here by LAPACK's batched ``np.linalg.solve``, NumPy's own way; the JAX plant eliminates
+   the wheels' 2×2 blocks and then the body's 3×3 Schur complement, ``rover._solve_step_matrix``, the same solution
+   to rounding; at batch 1024 one batched solve takes ~1 ms and one control step of the NumPy loop ~0.56 s);
+   a trial is accepted when the merit Σ(r/tol)² fell by the Armijo factor (1 − 2e-4 λ) (the next trial then at length
+   min(``STEP_LENGTH_GROWTH`` λ, 1)), otherwise λ shrinks to the minimiser of the interpolating
    quadratic, kept in [0.01 λ, 0.5 λ]; the solve stops once an
    accepted correction is within the tolerances (float32 scale × √(eps/eps_float32)) or after ``NEWTON_TRIPS``
    linearisations, and returns the last correction applied (converged), the linearly implicit Euler step (no trial

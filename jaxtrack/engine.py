@@ -210,7 +210,9 @@ def sharded_batch_rollout(
     replicated. Returns what :func:`batch_rollout` returns, batch-major.
 
     Each device's results are bitwise those of :func:`batch_rollout` jitted alone on its slice with the same
-    arguments (tested); against one program over the whole batch they agree to float rounding (XLA compiles other
+    arguments (tested with jax 0.10.2 and 0.11.2; with 0.12.1 every entry above one float32 ulp of its leaf's scale
+    still is, while the rounding residue of exact cancellations below it, e.g. a straight drive's 1e-20 m/s lateral
+    velocity, may differ); against one program over the whole batch they agree to float rounding (XLA compiles other
     shapes differently). Gradients through it are those of :func:`batch_rollout`: a replicated input's cotangent
     is summed over the devices (tested against the unsharded gradient in float64).
 
