@@ -90,7 +90,7 @@ from jaxtrack.terramechanics import _GRADED_WEIGHTS, _GRADING, _MAX_STRESS_RATIO
 
 class RoverState(NamedTuple):
     """Batched :class:`jaxtrack.plants.rover.RoverState`: pose, body_velocity, wheel_speed, wheel_angle,
-    motor_integral, lateral_slip (B, 3); steer_angle (B,)."""
+    motor_integral, lateral_slip (B, 3); steer_angle (B,); entry_angle (B, 3, 2), the entry-angle warm start."""
 
     pose: np.ndarray
     body_velocity: np.ndarray
@@ -99,6 +99,7 @@ class RoverState(NamedTuple):
     steer_angle: np.ndarray
     motor_integral: np.ndarray
     lateral_slip: np.ndarray
+    entry_angle: np.ndarray
 
 
 class RoverOutput(NamedTuple):
@@ -835,10 +836,11 @@ class _NewtonCarry(NamedTuple):
     entry: np.ndarray  # (B, 3, 2) entry angles of the last linearisation (``rover._newton``'s warm start)
 
 
-def _newton(c: PlantConstants, linearise, guess):
+def _newton(c: PlantConstants, linearise, guess, entry_start):
     """Backward-Euler root by Newton's method with a backtracking line search (``rover._newton``, including its warm
-    start of each linearisation's entry-angle solves at the last one's angles): runs while any rollout is
-    unfinished; the finished ones keep their values."""
+    start of each linearisation's entry-angle solves at the last one's angles, the first at ``entry_start``, the
+    previous step's): runs while any rollout is unfinished; the finished ones keep their values. Returns the point,
+    the contact, the converged flags and the last linearisation's entry angles (B, 3, 2)."""
     scale, tolerance = c.scale, c.tolerance
     batch, dtype = guess.shape[0], guess.dtype
 
@@ -851,7 +853,7 @@ def _newton(c: PlantConstants, linearise, guess):
     zeros = _Contact(np.zeros((batch, 9), dtype), *(np.zeros((batch, 3), dtype) for _ in range(4)))
     carry = _NewtonCarry(guess, np.full(batch, np.inf, dtype), np.zeros_like(guess), zeros, zeros, guess, zeros,
                          np.zeros(batch, np.int32), np.zeros(batch, dtype), np.zeros(batch, np.int32),
-                         np.zeros(batch, bool), np.full((batch, 3, 2), np.nan, dtype))
+                         np.zeros(batch, bool), np.asarray(entry_start, dtype))
     while True:
         active = ~carry.converged & (carry.trips < NEWTON_TRIPS)
         if not active.any():
@@ -884,7 +886,7 @@ def _newton(c: PlantConstants, linearise, guess):
     converged, stuck = carry.converged, carry.accepted <= 1
     point = _pick(converged, carry.point + carry.direction, _pick(stuck, carry.first_step, carry.point))
     contact = _pick_contact(converged, carry.next_contact, _pick_contact(stuck, carry.first_contact, carry.contact))
-    return point, contact, converged
+    return point, contact, converged, carry.entry
 
 
 def internal_force_torque(c, drawbar_pull, lateral_force, steer_angle):
@@ -918,7 +920,8 @@ def plant_step(c: PlantConstants, state: RoverState, control: Control, dt):
                      state.lateral_slip, dt)
     fast = _fast_vector(state)
     with np.errstate(all="ignore"):
-        new_fast, end, converged = _newton(c, lambda point, guess: _linearise(c, frozen, fast, dt, point, guess), fast)
+        new_fast, end, converged, entry = _newton(
+            c, lambda point, guess: _linearise(c, frozen, fast, dt, point, guess), fast, state.entry_angle)
     velocity, wheel_speed, integral = new_fast[:, 0:3], new_fast[:, 3:6], new_fast[:, 6:9]
     mid_heading = heading + 0.5 * dt * velocity[:, 2]
     cos_h, sin_h = np.cos(mid_heading), np.sin(mid_heading)
@@ -929,7 +932,7 @@ def plant_step(c: PlantConstants, state: RoverState, control: Control, dt):
     with np.errstate(all="ignore"):
         lateral_slip = lateral_slip_in_effect(c, *_kinematics(c, frozen, new_fast), state.lateral_slip, dt)
     new_state = RoverState(pose, velocity, wheel_speed, state.wheel_angle + dt * wheel_speed, steer, integral,
-                           lateral_slip)
+                           lateral_slip, entry)
     drawbar_pull, lateral_force, soil_torque = end.forces[:, 0:3], end.forces[:, 3:6], end.forces[:, 6:9]
     internal_force, internal_torque = internal_force_torque(c, drawbar_pull[:, 2], lateral_force[:, 2], steer_mid)
     body_rate = (velocity - state.body_velocity) / dt
@@ -968,7 +971,7 @@ def zero_output(c: PlantConstants, state: RoverState) -> RoverOutput:
 def plant_state(initial_state, batch: int, dtype) -> RoverState:
     """A :class:`RoverState` of (B, ...) arrays from a :class:`jaxtrack.plants.rover.RoverState`, unbatched or
     batched."""
-    shapes = ((3,), (3,), (3,), (3,), (), (3,), (3,))
+    shapes = ((3,), (3,), (3,), (3,), (), (3,), (3,), (3, 2))
     return RoverState(*(np.broadcast_to(np.asarray(getattr(initial_state, name), dtype), (batch,) + shape).copy()
                         for name, shape in zip(RoverState._fields, shapes)))
 

@@ -282,6 +282,7 @@ def climbing_turn():
         steer_angle=jnp.asarray(-0.05),
         motor_integral=jnp.array([0.001, -0.002, 0.0]),
         lateral_slip=jnp.zeros(3),
+        entry_angle=jnp.zeros((3, 2)),
     )
     return params, state, rover.RoverControl(jnp.array([0.38, 0.41, 0.40]), jnp.asarray(0.1))
 
@@ -309,10 +310,14 @@ def test_stepper_converges_to_radau_at_first_order():
 
 def test_warm_started_entry_angles_change_only_where_the_solves_start(monkeypatch):
     """Each linearisation of a step's Newton solve starts the wheels' entry-angle solves at the previous one's angles
-    (rover._newton). The same scenario as above with every solve started from Bekker's guess instead: the same
-    states after 100 steps of 2 ms to float64 rounding."""
+    (rover._newton), a step's first at the previous step's last (RoverState.entry_angle). The same scenario as above
+    with every solve started from Bekker's guess instead: the same states after 100 steps of 2 ms to float64
+    rounding; the warm start itself is carried (the state holds the last step's entry angles: 0.38–0.53 rad here,
+    not the 0 of no warm start)."""
     params, state, control = climbing_turn()
-    warm = rover.state_to_vector(simulate_to(params, state, control, 2e-3, 100)[0])
+    warm_state = simulate_to(params, state, control, 2e-3, 100)[0]
+    assert np.all((np.asarray(warm_state.entry_angle) > 0.3) & (np.asarray(warm_state.entry_angle) < tm.MAX_ENTRY_ANGLE))
+    warm = rover.state_to_vector(warm_state)
     cold_linearise = rover._linearise_step
     monkeypatch.setattr(rover, "_linearise_step", lambda *args, entry_guess=None: cold_linearise(*args[:5]))
 
@@ -338,6 +343,7 @@ def stalled_climb():
         steer_angle=jnp.asarray(0.061922912),
         motor_integral=jnp.array([0.0043718405, 0.004693069, -0.000544207]),
         lateral_slip=jnp.zeros(3),
+        entry_angle=jnp.zeros((3, 2)),
     )
     control = rover.RoverControl(jnp.array([0.39285713, 0.39285713, -0.0030738115]), jnp.asarray(0.0050658993))
     return params, state, control
@@ -382,12 +388,18 @@ def test_step_matrix_is_bordered_block_diagonal_and_its_solve_matches_lapack():
     saturating = saturating[:2] + (saturating[2]._replace(wheel_speed=saturating[2].wheel_speed + 5.0),)
     blocks = rover._WHEEL_BLOCKS
     rng = np.random.default_rng(4)
+
+    @jax.jit  # one compile for every case (all arguments are float64 arrays)
+    def step_matrix(params, state, control, dt, offset):
+        _, frozen = rover._steering_and_frozen(params, state, control, dt)
+        fast = rover._fast_vector(state)
+        return rover._linearise_step(params, frozen, fast, dt, fast + offset)[1]
+
     for params, state, control in (climbing_turn(), saturating, stalled_climb(), relaxing_turn()):
+        params, state, control = jax.tree.map(lambda x: jnp.asarray(x, F64), (params, state, control))
         for dt in (2e-3, 5e-3):
-            _, frozen = rover._steering_and_frozen(params, state, control, jnp.asarray(dt))
-            fast = rover._fast_vector(state)
-            point = fast + jnp.asarray(rng.normal(scale=1e-3, size=9))
-            matrix = np.asarray(rover._linearise_step(params, frozen, fast, jnp.asarray(dt), point)[1])
+            offset = jnp.asarray(rng.normal(scale=1e-3, size=9))
+            matrix = np.asarray(step_matrix(params, state, control, jnp.asarray(dt), offset))
             for i, rows in enumerate(blocks):
                 determinant = np.linalg.det(matrix[np.ix_(rows, rows)])
                 assert determinant >= 1.0, (i, determinant)

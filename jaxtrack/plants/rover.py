@@ -246,6 +246,10 @@ class RoverState(NamedTuple):
       motor_integral: (3,) [rad] ξ_i, the integrated speed errors of the PI speed loops.
       lateral_slip: (3,) [-] t_i = tan β in effect at each wheel (module docstring, Lateral slip at low speed): the
         steady V_y/√(V_x² + ε²) of the last step's end when ``lateral_relaxation_length`` is 0, else the relaxed one.
+      entry_angle: (3, 2) [rad] solver state, not physics: each wheel's entry angles θ₁ (forward, reverse travel
+        geometry) at the last step's final Newton linearisation, where the next step's entry-angle iterations start
+        (a warm start: it moves where they start, not their roots beyond float rounding; 0 = none, Bekker's guess).
+        Not part of :func:`state_to_vector`; :func:`state_derivative` gives it rate 0.
     """
 
     pose: jax.Array
@@ -255,6 +259,7 @@ class RoverState(NamedTuple):
     steer_angle: jax.Array
     motor_integral: jax.Array
     lateral_slip: jax.Array
+    entry_angle: jax.Array
 
 
 class RoverControl(NamedTuple):
@@ -427,9 +432,11 @@ def _static_loads_np(p, heading, steer):
 
 
 def rest_state(pose=(0.0, 0.0, 0.0), dtype=jnp.float32) -> RoverState:
-    """Rover at rest at ``pose`` (3,) [m, m, rad], PDW straight, motor integrators empty."""
+    """Rover at rest at ``pose`` (3,) [m, m, rad], PDW straight, motor integrators empty, no entry-angle warm
+    start."""
     zeros3 = jnp.zeros(3, dtype)
-    return RoverState(jnp.asarray(pose, dtype), zeros3, zeros3, zeros3, jnp.zeros((), dtype), zeros3, zeros3)
+    return RoverState(jnp.asarray(pose, dtype), zeros3, zeros3, zeros3, jnp.zeros((), dtype), zeros3, zeros3,
+                      jnp.zeros((NUM_WHEELS, 2), dtype))
 
 
 def rolling_state(params: RoverParams, speed, pose=(0.0, 0.0, 0.0), dtype=jnp.float32) -> RoverState:
@@ -760,7 +767,8 @@ def state_derivative(params: RoverParams, state: RoverState, control: RoverContr
     pose_rate = jnp.stack(
         [u * jnp.cos(heading) - v * jnp.sin(heading), u * jnp.sin(heading) + v * jnp.cos(heading), state.body_velocity[2]]
     )
-    return RoverState(pose_rate, rate[0:3], rate[3:6], state.wheel_speed, steer_rate, rate[6:9], slip_rate)
+    return RoverState(pose_rate, rate[0:3], rate[3:6], state.wheel_speed, steer_rate, rate[6:9], slip_rate,
+                      jnp.zeros_like(state.entry_angle))
 
 
 def _continuous_frozen(params: RoverParams, state: RoverState, steer_rate, control: RoverControl) -> _Frozen:
@@ -815,7 +823,7 @@ class _NewtonCarry(NamedTuple):
     entry: jax.Array  # (3, 2) entry angles of the last linearisation, where the next one's iterations start
 
 
-def _newton(linearise, guess) -> _NewtonCarry:
+def _newton(linearise, guess, entry_start) -> _NewtonCarry:
     """Backward-Euler root by Newton's method with a backtracking line search; ``linearise(z, entry_guess)`` returns
     the residual, its Jacobian, the contact, the contact's Jacobian and the entry angles at z (:func:`_linearise_step`).
 
@@ -845,6 +853,8 @@ def _newton(linearise, guess) -> _NewtonCarry:
     Each linearisation after the first starts the wheels' entry-angle iterations from the entry angles of the one
     before (a warm start: the trial points of one step are close, so 2 trips instead of 6 from Bekker's guess); the
     roots, hence the results, are the same to float rounding, and each element's depend only on its own trials.
+    The first starts them at ``entry_start`` (3, 2) [rad], the previous step's last angles
+    (:attr:`RoverState.entry_angle`; where not > 0, Bekker's guess).
     """
     dtype = guess.dtype
     scale = jnp.asarray(_CORRECTION_TOLERANCE, dtype)
@@ -870,7 +880,7 @@ def _newton(linearise, guess) -> _NewtonCarry:
                                  zeros(NUM_WHEELS))
     start = _NewtonCarry(guess, zero + jnp.inf, zeros(*guess.shape), contact_zeros, contact_zeros, guess,
                          contact_zeros, zero.astype(jnp.int32), zero, jnp.zeros((), jnp.int32), zero != 0.0,
-                         zeros(NUM_WHEELS, 2) + jnp.nan)
+                         jax.lax.stop_gradient(entry_start).astype(dtype) + zero)
 
     def unfinished(carry):
         return (~carry.converged) & (carry.trips < NEWTON_TRIPS)
@@ -1042,11 +1052,12 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
         return new_fast - fast - dt * _fast_rhs(params, frozen, new_fast)[0]
 
     def solve(_, guess):
-        final = _newton(functools.partial(_linearise_step, params, frozen, fast, dt), guess)
+        final = _newton(functools.partial(_linearise_step, params, frozen, fast, dt), guess, state.entry_angle)
         # The flag as a float: custom_root gives its aux a zero tangent of the aux's own dtype (bool breaks jvp).
-        return final.point, (final.contact, jnp.where(final.converged, 0.0, 1.0).astype(dtype))
+        return final.point, (final.contact, jnp.where(final.converged, 0.0, 1.0).astype(dtype), final.entry)
 
-    new_fast, (solved, unconverged) = jax.lax.custom_root(residual, fast, solve, _dense_tangent_solve, has_aux=True)
+    new_fast, (solved, unconverged, entry) = jax.lax.custom_root(residual, fast, solve, _dense_tangent_solve,
+                                                                 has_aux=True)
     end = _contact_at(params, frozen, new_fast, solved)
 
     velocity, wheel_speed, integral = new_fast[0:3], new_fast[3:6], new_fast[6:9]
@@ -1060,7 +1071,8 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
         params, kinematics[:, 0], kinematics[:, 1], kinematics[:, 2], frozen.lateral_slip, dt
     )
     new_state = RoverState(
-        pose, velocity, wheel_speed, state.wheel_angle + dt * wheel_speed, steer, integral, lateral_slip
+        pose, velocity, wheel_speed, state.wheel_angle + dt * wheel_speed, steer, integral, lateral_slip,
+        jax.lax.stop_gradient(entry),
     )
 
     drawbar_pull, lateral_force, soil_torque = end.forces[0:3], end.forces[3:6], end.forces[6:9]
@@ -1125,7 +1137,8 @@ class RoverVehicle:
 
 
 def state_to_vector(state: RoverState):
-    """Flatten a :class:`RoverState` to (19,) [X, Y, ψ, u, v, ω_z, ω_0..2, θ_0..2, δ, ξ_0..2, t_0..2]."""
+    """Flatten a :class:`RoverState` to (19,) [X, Y, ψ, u, v, ω_z, ω_0..2, θ_0..2, δ, ξ_0..2, t_0..2] (the physical
+    state: the solver's entry-angle warm start is left out)."""
     return jnp.concatenate(
         [state.pose, state.body_velocity, state.wheel_speed, state.wheel_angle, state.steer_angle[None],
          state.motor_integral, state.lateral_slip]
@@ -1133,8 +1146,9 @@ def state_to_vector(state: RoverState):
 
 
 def vector_to_state(vector) -> RoverState:
-    """Inverse of :func:`state_to_vector`."""
-    return RoverState(vector[0:3], vector[3:6], vector[6:9], vector[9:12], vector[12], vector[13:16], vector[16:19])
+    """Inverse of :func:`state_to_vector` (no entry-angle warm start)."""
+    return RoverState(vector[0:3], vector[3:6], vector[6:9], vector[9:12], vector[12], vector[13:16], vector[16:19],
+                      jnp.zeros((NUM_WHEELS, 2), vector.dtype))
 
 
 # --------------------------------------------------------------------------------------------------------------
