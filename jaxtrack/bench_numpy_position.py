@@ -8,7 +8,7 @@ over a batch axis, in the engine's order (sample at t_k, control, ``substeps`` p
 outputs averaged). Per tick, as ``jaxtrack.controllers.position`` numbers its steps: (1) motor velocities from the
 encoder difference, low-passed; (2) motor DOBs on the previous torque; (3) the TVNN (5 → 15 tanh → 1) and its
 complementary fusion with the accelerometer; (4) the heading Kalman filter (predict, gyro update, lateral
-accelerometer update, Joseph form, 3×3 covariances as (B, 3, 3)); (5) crawler velocities and DFOBs; (6) dead
+accelerometer update, Joseph form, on the covariance's entries as (B,) arrays); (5) crawler velocities and DFOBs; (6) dead
 reckoning; (7) the WOB and its decomposition; (8) the PD on the commanded circle; (9) VTVC; (10) the acceleration
 reference; (11) the proposed (ITC) or matrix-D distribution and the traction budget; (12) the PI force control
 with conditional integration and the torque saturation.
@@ -111,33 +111,43 @@ def command(p, time):
     return np.stack([x, y, heading]), np.stack([dx, dy, heading_rate])
 
 
-def _kalman_update(mean, covariance, row, measurement, noise):
-    """One scalar-measurement update in Joseph form (``heading._update``); row (B, 3) or (3,)."""
-    row = np.broadcast_to(row, mean.shape)
-    innovation = measurement - np.einsum("bi,bi->b", row, mean)
-    ph = np.einsum("bij,bj->bi", covariance, row)
-    gain = ph / (np.einsum("bi,bi->b", row, ph) + noise)[:, None]
-    mean = mean + gain * innovation[:, None]
-    identity_minus = np.eye(3, dtype=mean.dtype) - gain[:, :, None] * row[:, None, :]
-    covariance = identity_minus @ covariance @ np.swapaxes(identity_minus, 1, 2) + noise * (
-        gain[:, :, None] * gain[:, None, :]
-    )
+def _joseph(mean, covariance, ph, innovation_variance, innovation):
+    """One scalar-measurement update (``heading._update``) on the entries: mean, a list of 3 (B,) arrays;
+    covariance, a dict {(i, j): (B,)} of the upper triangle; ph = P h (3 arrays), s = h·ph + r and the innovation
+    z − h·m of the row h. The Joseph form (I − K h) P (I − K h)ᵀ + r K Kᵀ expanded for a symmetric P:
+    P − K phᵀ − ph Kᵀ + s K Kᵀ, with K = ph/s."""
+    gain = [x / innovation_variance for x in ph]
+    mean = [m + k * innovation for m, k in zip(mean, gain)]
+    covariance = {
+        (i, j): value - gain[i] * ph[j] - ph[i] * gain[j] + innovation_variance * (gain[i] * gain[j])
+        for (i, j), value in covariance.items()
+    }
     return mean, covariance
 
 
 def heading_step(h, mean, covariance, gyro, lateral_accel, forward_speed):
-    """Predict and update the heading filter (``observers.heading.step``)."""
-    dtype = mean.dtype
-    transition = np.eye(3, dtype=dtype)
-    transition[0, 1] = h.period
-    process = np.diag(np.asarray([0.0, h.yaw_rate_walk * h.period, h.bias_walk * h.period], dtype))
-    mean = mean @ transition.T
-    covariance = transition @ covariance @ transition.T + process
-    mean, covariance = _kalman_update(mean, covariance, np.asarray([0.0, 1.0, 1.0], dtype), gyro, h.gyro_noise)
-    zeros = np.zeros_like(forward_speed)
-    accel_row = np.stack([zeros, forward_speed, zeros], axis=-1)
-    mean, covariance = _kalman_update(mean, covariance, accel_row, lateral_accel, h.accel_noise)
-    return mean, 0.5 * (covariance + np.swapaxes(covariance, 1, 2))
+    """Predict and update the heading filter (``observers.heading.step``), entry by entry on (B,) arrays (the JAX
+    filter's form; as (B, 3, 3) ``matmul``/``einsum`` products it took 2.5 ms per call at batch 4096 in float32)."""
+    period = h.period
+    # Predict: F = [[1, T, 0], [0, 1, 0], [0, 0, 1]], Q = diag(0, q_ω T, q_b T).
+    m = [mean[:, 0] + period * mean[:, 1], mean[:, 1], mean[:, 2]]
+    c = covariance
+    p = {
+        (0, 0): c[:, 0, 0] + period * (c[:, 0, 1] + c[:, 1, 0]) + period * period * c[:, 1, 1],
+        (0, 1): c[:, 0, 1] + period * c[:, 1, 1],
+        (0, 2): c[:, 0, 2] + period * c[:, 1, 2],
+        (1, 1): c[:, 1, 1] + h.yaw_rate_walk * period,
+        (1, 2): c[:, 1, 2],
+        (2, 2): c[:, 2, 2] + h.bias_walk * period,
+    }
+    # Gyro row h = (0, 1, 1).
+    ph = [p[0, 1] + p[0, 2], p[1, 1] + p[1, 2], p[1, 2] + p[2, 2]]
+    m, p = _joseph(m, p, ph, ph[1] + ph[2] + h.gyro_noise, gyro - (m[1] + m[2]))
+    # Lateral accelerometer row h = (0, v̂_x, 0).
+    ph = [p[0, 1] * forward_speed, p[1, 1] * forward_speed, p[1, 2] * forward_speed]
+    m, p = _joseph(m, p, ph, forward_speed * ph[1] + h.accel_noise, lateral_accel - forward_speed * m[1])
+    rows = [[p[min(i, j), max(i, j)] for j in range(3)] for i in range(3)]
+    return np.stack(m, axis=-1), np.stack([np.stack(row, axis=-1) for row in rows], axis=-2)
 
 
 def tvnn(c: Constants, features):

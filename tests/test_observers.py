@@ -202,6 +202,53 @@ def test_heading_filter_estimates_gyro_bias_while_moving():
     assert np.max(np.abs(np.asarray(means[:, 0]) - true_heading)) < 0.02
 
 
+def _textbook_heading_filter(params, mean, covariance, gyro, accel, speed):
+    """The filter of :mod:`jaxtrack.observers.heading` as matrices (NumPy float64): predict, then the gyro and the
+    accelerometer rows, each in Joseph form."""
+    period = float(params.period)
+    transition = np.array([[1.0, period, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    process = np.diag([0.0, float(params.yaw_rate_walk) * period, float(params.bias_walk) * period])
+    mean, covariance = transition @ mean, transition @ covariance @ transition.T + process
+    for row, z, r in (([0.0, 1.0, 1.0], gyro, float(params.gyro_noise)), ([0.0, speed, 0.0], accel,
+                                                                          float(params.accel_noise))):
+        row = np.asarray(row)
+        gain = covariance @ row / (row @ covariance @ row + r)
+        mean = mean + gain * (z - row @ mean)
+        joseph = np.eye(3) - np.outer(gain, row)
+        covariance = joseph @ covariance @ joseph.T + r * np.outer(gain, gain)
+    return mean, 0.5 * (covariance + covariance.T)
+
+
+def test_heading_filter_is_the_textbook_matrix_filter():
+    # The filter is written entry by entry (no batched 3x3 dots); it must be the matrix filter to float64 rounding,
+    # over random readings and speeds (either sign, and zero, where the accelerometer row carries no information),
+    # one vehicle and a vmapped batch alike.
+    params = heading.default_params(dtype=jnp.float64)
+    rng = np.random.default_rng(11)
+    steps, batch = 60, 4
+    gyro, accel = rng.normal(0.0, 0.5, (steps, batch)), rng.normal(0.0, 1.0, (steps, batch))
+    speed = rng.uniform(-0.6, 0.6, (steps, batch))
+    speed[::7] = 0.0
+    start = jnp.asarray(rng.uniform(-3.0, 3.0, batch))
+
+    def run(initial, g, a, v):
+        return jax.lax.scan(lambda s, x: (heading.step(params, s, *x), None), initial, (g, a, v))[0]
+
+    initial = jax.vmap(lambda h: heading.init(params, h, 0.002))(start)
+    final = jax.jit(jax.vmap(run, in_axes=(0, 1, 1, 1)))(initial, gyro, accel, speed)
+    for b in range(batch):
+        mean, covariance = np.asarray(heading.init(params, start[b], 0.002).mean), np.diag(
+            [1e-8, 1e-4, float(params.initial_bias_var)])
+        for k in range(steps):
+            mean, covariance = _textbook_heading_filter(params, mean, covariance, gyro[k, b], accel[k, b], speed[k, b])
+        np.testing.assert_allclose(np.asarray(final.mean[b]), mean, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(np.asarray(final.covariance[b]), covariance, rtol=1e-10,
+                                   atol=1e-12 * np.abs(covariance).max())
+        assert np.all(np.linalg.eigvalsh(np.asarray(final.covariance[b])) > 0)
+    single = jax.jit(run)(heading.init(params, start[0], 0.002), gyro[:, 0], accel[:, 0], speed[:, 0])
+    np.testing.assert_allclose(np.asarray(single.covariance), np.asarray(final.covariance[0]), rtol=1e-14, atol=0)
+
+
 def test_vtvc_reference_is_limited_as_eq_31():
     from jaxtrack.controllers.position import virtual_turning_rate
 

@@ -248,7 +248,7 @@ class PositionController:
         )
         # 4. heading
         heading_state = heading.step(p.heading, state.heading, measurement.gyro, measurement.accel[1], velocity_estimate)
-        phi, yaw_rate = heading_state.mean[0], heading_state.mean[1]
+        phi, yaw_rate = heading_state.heading, heading_state.yaw_rate
         cos_phi, sin_phi = jnp.cos(phi), jnp.sin(phi)
         # 5. crawler velocities (eq. 10) and DFOB (eq. 11)
         half_tread = 0.5 * p.tread

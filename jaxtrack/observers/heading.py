@@ -10,7 +10,8 @@ w_ω ~ N(0, q_ω T), w_b ~ N(0, q_b T). Measurements:
   acceleration), n_a ~ N(0, r_a), with v̂_x the estimated translational velocity, so H = [0, v̂_x, 0].
 
 The accelerometer row makes the gyro bias observable whenever the vehicle moves; at rest the filter integrates the
-gyro. The update is the Joseph form (numerically symmetric covariance), written out for 3 states (no LAPACK call).
+gyro. The update is the Joseph form (numerically symmetric covariance), written out entry by entry for the 3 states
+(below: no batched dots, no LAPACK call).
 """
 
 from __future__ import annotations
@@ -34,10 +35,31 @@ class HeadingParams(NamedTuple):
 
 
 class HeadingState(NamedTuple):
-    """mean: (3,) (φ [rad], ω [rad/s], b_g [rad/s]); covariance: (3, 3)."""
+    """Filter state, one scalar per field (under ``vmap`` each is a (B,) array; why: the note above :func:`step`):
+    the mean heading φ [rad], yaw_rate ω [rad/s] and gyro_bias b_g [rad/s], and the upper triangle p_ij of their
+    covariance P (3×3, symmetric, index order φ, ω, b_g): p00 [rad²], p01 and p02 [rad²/s], p11, p12 and p22
+    [rad²/s²]. :attr:`mean` (…, 3) and :attr:`covariance` (…, 3, 3) stack them."""
 
-    mean: jax.Array
-    covariance: jax.Array
+    heading: jax.Array
+    yaw_rate: jax.Array
+    gyro_bias: jax.Array
+    p00: jax.Array
+    p01: jax.Array
+    p02: jax.Array
+    p11: jax.Array
+    p12: jax.Array
+    p22: jax.Array
+
+    @property
+    def mean(self) -> jax.Array:
+        """(…, 3) (φ [rad], ω [rad/s], b_g [rad/s])."""
+        return jnp.stack([self.heading, self.yaw_rate, self.gyro_bias], axis=-1)
+
+    @property
+    def covariance(self) -> jax.Array:
+        """(…, 3, 3) covariance of the mean, symmetric."""
+        rows = [[self.p00, self.p01, self.p02], [self.p01, self.p11, self.p12], [self.p02, self.p12, self.p22]]
+        return jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
 
 
 def default_params(period=0.003, gyro_noise_std=0.005, accel_noise_std=0.2, calibration_samples=500.0,
@@ -56,18 +78,81 @@ def init(params: HeadingParams, heading, gyro_offset=0.0) -> HeadingState:
     ``gyro_offset`` [rad/s] with variance ``params.initial_bias_var``."""
     heading = jnp.asarray(heading)
     dtype = heading.dtype
-    mean = jnp.stack([heading, jnp.zeros((), dtype), jnp.asarray(gyro_offset, dtype)])
-    covariance = jnp.diag(jnp.stack([jnp.asarray(1e-8, dtype), jnp.asarray(1e-4, dtype), params.initial_bias_var.astype(dtype)]))
-    return HeadingState(mean, covariance)
+    zero = jnp.zeros((), dtype)
+    return HeadingState(
+        heading, zero, jnp.asarray(gyro_offset, dtype),
+        jnp.asarray(1e-8, dtype), zero, zero, jnp.asarray(1e-4, dtype), zero, params.initial_bias_var.astype(dtype),
+    )
+
+
+# The filter is written on the entries of its mean and covariance as separate scalars, with the structural zeros
+# and ones of the transition and measurement rows folded away in Python (a literal 0.0 or 1.0 below is a structure,
+# not a value): under ``vmap`` every term is a (B,) array that XLA fuses into elementwise kernels. Measured on the
+# circle loop (2026-12-18, batch 2048 on one device, per-thunk trace): as (3, 3) matrix products the filter became
+# (B, 3, 3) batched dots, each its own library call, 8.5 % of the kernel time; the entries stacked back into (3,)
+# and (3, 3) state arrays became one concatenate fusion that re-evaluated the shared gain and product terms for
+# every entry (6 %); kept as separate state leaves (:class:`HeadingState`) the filter is 0.9 %, and the loop at
+# batch 4096 on two devices ran 1.28-1.35 M against 1.15-1.19 M control steps per second. Same arithmetic as the
+# matrix form up to the order of each dot's terms (float64 states within 2e-16 relative over 50 steps;
+# ``tests/test_observers.py`` checks the filter against a textbook matrix one).
+
+
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # the stored entries p_ij of the symmetric covariance
+
+
+def _is_literal(x, value):
+    return type(x) is float and x == value
+
+
+def _mul(a, b):
+    if _is_literal(a, 0.0) or _is_literal(b, 0.0):
+        return 0.0
+    if _is_literal(a, 1.0):
+        return b
+    if _is_literal(b, 1.0):
+        return a
+    return a * b
+
+
+def _add(a, b):
+    if _is_literal(a, 0.0):
+        return b
+    if _is_literal(b, 0.0):
+        return a
+    return a + b
+
+
+def _sub(a, b):
+    return a if _is_literal(b, 0.0) else a - b
+
+
+def _dot(row, column):
+    total = 0.0
+    for a, b in zip(row, column):
+        total = _add(total, _mul(a, b))
+    return total
+
+
+def _matmul(left, right):
+    """Product of two 3×3 nested lists (entries arrays or structural literals)."""
+    return [[_dot(left[i], [right[k][j] for k in range(3)]) for j in range(3)] for i in range(3)]
+
+
+def _transpose(matrix):
+    return [[matrix[j][i] for j in range(3)] for i in range(3)]
 
 
 def _update(mean, covariance, row, measurement, noise):
-    innovation = measurement - row @ mean
-    ph = covariance @ row
-    gain = ph / (row @ ph + noise)
-    mean = mean + gain * innovation
-    identity_minus = jnp.eye(3, dtype=mean.dtype) - jnp.outer(gain, row)
-    covariance = identity_minus @ covariance @ identity_minus.T + noise * jnp.outer(gain, gain)
+    """One scalar measurement z = h·s + n, n ~ N(0, r), in Joseph form P⁺ = (I − K h)P(I − K h)ᵀ + r K Kᵀ.
+
+    mean: 3 scalars; covariance: 3×3 nested list; row h: 3 entries (arrays or structural 0.0/1.0)."""
+    innovation = _sub(measurement, _dot(row, mean))
+    ph = [_dot(covariance[i], row) for i in range(3)]
+    gain = [p / (_dot(row, ph) + noise) for p in ph]
+    mean = [_add(m, g * innovation) for m, g in zip(mean, gain)]
+    identity_minus = [[_sub(1.0 if i == j else 0.0, _mul(gain[i], row[j])) for j in range(3)] for i in range(3)]
+    covariance = _matmul(_matmul(identity_minus, covariance), _transpose(identity_minus))
+    covariance = [[covariance[i][j] + noise * (gain[i] * gain[j]) for j in range(3)] for i in range(3)]
     return mean, covariance
 
 
@@ -77,13 +162,15 @@ def step(params: HeadingParams, state: HeadingState, gyro, lateral_accel, forwar
     Args:
       gyro: () [rad/s] measured yaw rate; lateral_accel: () [m/s²] measured a_y; forward_speed: () [m/s] v̂_x.
     """
-    dtype = state.mean.dtype
     period = params.period
-    transition = jnp.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], dtype).at[0, 1].set(period)
-    process = jnp.diag(jnp.stack([jnp.zeros((), dtype), params.yaw_rate_walk * period, params.bias_walk * period]))
-    mean = transition @ state.mean
-    covariance = transition @ state.covariance @ transition.T + process
-    mean, covariance = _update(mean, covariance, jnp.array([0.0, 1.0, 1.0], dtype), gyro, params.gyro_noise)
-    accel_row = jnp.stack([jnp.zeros((), dtype), forward_speed, jnp.zeros((), dtype)])
-    mean, covariance = _update(mean, covariance, accel_row, lateral_accel, params.accel_noise)
-    return HeadingState(mean, 0.5 * (covariance + covariance.T))
+    transition = [[1.0, period, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    process = [0.0, params.yaw_rate_walk * period, params.bias_walk * period]
+    mean = [_dot(transition[i], [state.heading, state.yaw_rate, state.gyro_bias]) for i in range(3)]
+    s = state
+    covariance = [[s.p00, s.p01, s.p02], [s.p01, s.p11, s.p12], [s.p02, s.p12, s.p22]]
+    covariance = _matmul(_matmul(transition, covariance), _transpose(transition))
+    covariance = [[_add(covariance[i][j], process[i] if i == j else 0.0) for j in range(3)] for i in range(3)]
+    mean, covariance = _update(mean, covariance, (0.0, 1.0, 1.0), gyro, params.gyro_noise)
+    mean, covariance = _update(mean, covariance, (0.0, forward_speed, 0.0), lateral_accel, params.accel_noise)
+    upper = [0.5 * (covariance[i][j] + covariance[j][i]) if i != j else covariance[i][i] for i, j in _UPPER]
+    return HeadingState(*mean, *upper)
