@@ -15,7 +15,8 @@ per-thunk times from ``jax.profiler`` taken as the 10th percentile × count, so 
 the optimised HLO has 376 fusions and 15 while loops; one control step runs ~2,150 thunks per device (the step
 body's 101 fusions, 6 plant sub-steps of 78 fusions, and per sub-step two Newton loops of 4 trips × 33 fusions).
 Pieces timed alone (same batch, same run): plant sub-steps 89 % of the loop, the controller 12 % (heading Kalman
-filter 6 %: its 3×3 matrices become (B, 3, 3) dots; TVNN 1.5 %; sin/cos/atan2 of the controller 1 %; DOBs, WOB,
+filter 6 %: its 3×3 matrices became (B, 3, 3) dots, written entry by entry since 2026-12-18, 1 % of the kernels
+now (:mod:`jaxtrack.observers.heading`); TVNN 1.5 %; sin/cos/atan2 of the controller 1 %; DOBs, WOB,
 distribution, PD < 1 %), sensors 3 %. Inside the plant the two crawler Newton solves are ~50 % of the loop, the
 body update (four evaluations of the 8-node skid quadrature, 3×3 solve) ~25 %. XLA:CPU scalarises sin, cos and
 atan2 into libm calls (``sincosf``, ``sinf``, ``cosf``, ``atan2f`` in 8 kernels; 1.6 % of the samples under perf),
