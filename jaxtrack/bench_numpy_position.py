@@ -111,43 +111,38 @@ def command(p, time):
     return np.stack([x, y, heading]), np.stack([dx, dy, heading_rate])
 
 
-def _joseph(mean, covariance, ph, innovation_variance, innovation):
-    """One scalar-measurement update (``heading._update``) on the entries: mean, a list of 3 (B,) arrays;
-    covariance, a dict {(i, j): (B,)} of the upper triangle; ph = P h (3 arrays), s = h·ph + r and the innovation
-    z − h·m of the row h. The Joseph form (I − K h) P (I − K h)ᵀ + r K Kᵀ expanded for a symmetric P:
-    P − K phᵀ − ph Kᵀ + s K Kᵀ, with K = ph/s."""
-    gain = [x / innovation_variance for x in ph]
+def _joseph(mean, covariance, row, measurement, noise):
+    """One scalar-measurement update in Joseph form (``heading._update``), on the entries: mean, a list of 3 (B,)
+    arrays; covariance, a 3×3 nested list of (B,) arrays; row h, 3 entries ((B,) arrays or floats)."""
+    innovation = measurement - sum(h * m for h, m in zip(row, mean))
+    ph = [sum(covariance[i][k] * row[k] for k in range(3)) for i in range(3)]
+    gain = [x / (sum(h * y for h, y in zip(row, ph)) + noise) for x in ph]
     mean = [m + k * innovation for m, k in zip(mean, gain)]
-    covariance = {
-        (i, j): value - gain[i] * ph[j] - ph[i] * gain[j] + innovation_variance * (gain[i] * gain[j])
-        for (i, j), value in covariance.items()
-    }
+    joseph = [[(1.0 if i == j else 0.0) - gain[i] * row[j] for j in range(3)] for i in range(3)]
+    left = [[sum(joseph[i][k] * covariance[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
+    covariance = [
+        [sum(left[i][k] * joseph[j][k] for k in range(3)) + noise * (gain[i] * gain[j]) for j in range(3)]
+        for i in range(3)
+    ]
     return mean, covariance
 
 
 def heading_step(h, mean, covariance, gyro, lateral_accel, forward_speed):
     """Predict and update the heading filter (``observers.heading.step``), entry by entry on (B,) arrays (the JAX
-    filter's form; as (B, 3, 3) ``matmul``/``einsum`` products it took 2.5 ms per call at batch 4096 in float32)."""
+    filter's form; as (B, 3, 3) ``matmul``/``einsum`` products it took 2.5 ms per call at batch 4096 in float32,
+    written so 0.68 ms)."""
     period = h.period
     # Predict: F = [[1, T, 0], [0, 1, 0], [0, 0, 1]], Q = diag(0, q_ω T, q_b T).
     m = [mean[:, 0] + period * mean[:, 1], mean[:, 1], mean[:, 2]]
-    c = covariance
-    p = {
-        (0, 0): c[:, 0, 0] + period * (c[:, 0, 1] + c[:, 1, 0]) + period * period * c[:, 1, 1],
-        (0, 1): c[:, 0, 1] + period * c[:, 1, 1],
-        (0, 2): c[:, 0, 2] + period * c[:, 1, 2],
-        (1, 1): c[:, 1, 1] + h.yaw_rate_walk * period,
-        (1, 2): c[:, 1, 2],
-        (2, 2): c[:, 2, 2] + h.bias_walk * period,
-    }
-    # Gyro row h = (0, 1, 1).
-    ph = [p[0, 1] + p[0, 2], p[1, 1] + p[1, 2], p[1, 2] + p[2, 2]]
-    m, p = _joseph(m, p, ph, ph[1] + ph[2] + h.gyro_noise, gyro - (m[1] + m[2]))
-    # Lateral accelerometer row h = (0, v̂_x, 0).
-    ph = [p[0, 1] * forward_speed, p[1, 1] * forward_speed, p[1, 2] * forward_speed]
-    m, p = _joseph(m, p, ph, forward_speed * ph[1] + h.accel_noise, lateral_accel - forward_speed * m[1])
-    rows = [[p[min(i, j), max(i, j)] for j in range(3)] for i in range(3)]
-    return np.stack(m, axis=-1), np.stack([np.stack(row, axis=-1) for row in rows], axis=-2)
+    c = [[covariance[:, i, j] for j in range(3)] for i in range(3)]
+    fc = [[c[0][j] + period * c[1][j] for j in range(3)], c[1], c[2]]  # F P
+    p = [[fc[i][0] + period * fc[i][1], fc[i][1], fc[i][2]] for i in range(3)]  # (F P) Fᵀ
+    p[1][1] = p[1][1] + h.yaw_rate_walk * period
+    p[2][2] = p[2][2] + h.bias_walk * period
+    m, p = _joseph(m, p, [0.0, 1.0, 1.0], gyro, h.gyro_noise)
+    m, p = _joseph(m, p, [0.0, forward_speed, 0.0], lateral_accel, h.accel_noise)
+    symmetric = [[0.5 * (p[i][j] + p[j][i]) for j in range(3)] for i in range(3)]
+    return np.stack(m, axis=-1), np.stack([np.stack(row, axis=-1) for row in symmetric], axis=-2)
 
 
 def tvnn(c: Constants, features):
