@@ -57,6 +57,11 @@ round-robin to the local devices (each device runs its own copy of the executabl
 Chunk size, device count, process count and which process ran which chunk therefore change nothing, bitwise;
 ``replay`` reruns rollout i alone in lane ``i mod batch`` of one block and reproduces its table row exactly;
 ``batch`` itself is part of the sweep's identity (another batch moves results at float32 rounding level).
+Bitwise identity holds within one build (jaxtrack and jax versions, XLA options, CPU): the closed loops amplify
+rounding, so a change of the compiled arithmetic at rounding level moves some rows by more. Measured on
+``experiments/sweep_circle.toml`` (10 000 rollouts, 2026-12-18) across the heading filter's rewrite from matrix
+products to entries (float64 states equal to 2e-16): 91 % of the rows bitwise unchanged, 94 rows moved by more than
+1 % (at most 37 %), every metric's mean by less than 5e-5 relative. Compare rows across builds by their statistics.
 
 Several processes or hosts: start the same command once per process with ``--coordinator HOST:PORT --num-processes N
 --process-id I`` (``jax.distributed.initialize``; process 0 is the coordinator). Process I runs the chunks c with
