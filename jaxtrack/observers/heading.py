@@ -58,8 +58,11 @@ class HeadingState(NamedTuple):
     @property
     def covariance(self) -> jax.Array:
         """(…, 3, 3) covariance of the mean, symmetric."""
-        rows = [[self.p00, self.p01, self.p02], [self.p01, self.p11, self.p12], [self.p02, self.p12, self.p22]]
-        return jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
+        return jnp.stack([jnp.stack(row, axis=-1) for row in self._covariance_entries()], axis=-2)
+
+    def _covariance_entries(self):
+        """The covariance as a 3×3 nested list of the stored entries (p_ji = p_ij)."""
+        return [[self.p00, self.p01, self.p02], [self.p01, self.p11, self.p12], [self.p02, self.p12, self.p22]]
 
 
 def default_params(period=0.003, gyro_noise_std=0.005, accel_noise_std=0.2, calibration_samples=500.0,
@@ -166,9 +169,7 @@ def step(params: HeadingParams, state: HeadingState, gyro, lateral_accel, forwar
     transition = [[1.0, period, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     process = [0.0, params.yaw_rate_walk * period, params.bias_walk * period]
     mean = [_dot(transition[i], [state.heading, state.yaw_rate, state.gyro_bias]) for i in range(3)]
-    s = state
-    covariance = [[s.p00, s.p01, s.p02], [s.p01, s.p11, s.p12], [s.p02, s.p12, s.p22]]
-    covariance = _matmul(_matmul(transition, covariance), _transpose(transition))
+    covariance = _matmul(_matmul(transition, state._covariance_entries()), _transpose(transition))
     covariance = [[_add(covariance[i][j], process[i] if i == j else 0.0) for j in range(3)] for i in range(3)]
     mean, covariance = _update(mean, covariance, (0.0, 1.0, 1.0), gyro, params.gyro_noise)
     mean, covariance = _update(mean, covariance, (0.0, forward_speed, 0.0), lateral_accel, params.accel_noise)
