@@ -68,6 +68,9 @@ def _env(devices: int, cache: Path) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_ENABLE_X64")}
     env.update(JAXTRACK_HOST_DEVICES=str(devices), JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(cache),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    # The processes run in the workspace, not the checkout: put the checkout under test first on their path, so that
+    # they import it rather than whatever copy of jaxtrack is installed (or none).
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH", "")) if p)
     return env
 
 
