@@ -48,8 +48,14 @@ an affine leaf) and is set as base + slope·(value − smallest) in float64, the
 build). The joint probe checks that the parameters add. A parameter that changes the static loop, the number of
 steps or the leaves' structure, or a leaf non-affinely, is refused naming it. The loop is compiled once.
 
-Reproducibility: every rollout is computed by the same single-device executable, which runs ``batch`` rollouts with
-*every* leaf batched (so that no two rollouts share an operand and nothing couples lanes), in lane ``i mod batch``.
+Reproducibility: every rollout is computed by the same single-device executable, which runs ``batch`` rollouts, in
+lane ``i mod batch``. Batched (one value per lane) are the leaves some rollouts differ in: those a numeric parameter
+moves and those a choice builds differently (:attr:`ParameterMap.varying`). Every other leaf is the same for all
+rollouts and is a constant of the executable, so that XLA folds the arithmetic on constants alone. Until 2026-12-18
+every leaf was batched: on ``sweep_circle.toml`` (2 varying leaves of 82, one device, 500 control steps) the block
+ran 198,166 → 257,187 control steps/s at 64 lanes and 323,080 → 408,296 at 1024 with the constants. No operation
+couples lanes: an element's result depends on its own operands and iterates only (the Newton loops run to their
+block's slowest lane, and a stopped element stays unchanged).
 XLA:CPU's vectorised code is not bitwise invariant to the batch shape nor to the lane (measured: differences of
 1e-7 after one step that grow along the rollout), and a multi-device SPMD program is not bitwise equal to a
 single-device one, so the sweep does not shard one program over the devices: it dispatches whole ``batch`` blocks
@@ -548,6 +554,9 @@ class ParameterMap:
                         raise ConfigError(f"parameters: {', '.join(changed)} do not act independently on "
                                           f"{self.names[j]} (it is not a sum of affine terms); sweep them separately")
         self.bases = [np.stack([base[j] for base in bases]) for j in range(len(self.like))]
+        # Leaves that differ between rollouts: those a numeric parameter moves and those a choice rebuilds differently.
+        self.varying = sorted(set().union(*self.kinds.values()) | {
+            j for j, stacked in enumerate(self.bases) if not all(np.array_equal(b, stacked[0]) for b in stacked)})
         self.slopes = {path: {j: np.stack([s[j] for s in per_combo]) for j in per_combo[0]} if per_combo else {}
                        for path, per_combo in slopes.items()}
 
@@ -745,14 +754,21 @@ class Sweep:
         import jax
 
         loop, num_steps, treedef, seed = self.loop, self.num_steps, self.map.treedef, self.cfg.sweep["seed"]
+        varying = set(self.map.varying)
+        # The leaves no parameter changes are the same in every rollout: constants of the executable (module
+        # docstring, Reproducibility), batched are only the varying ones.
+        shared = {j: self.map.bases[j][0] for j in range(len(self.map.like)) if j not in varying}
+        axes = jax.tree.unflatten(treedef, [0 if j in varying else None for j in range(len(self.map.like))])
 
-        def block(leaves, indices):
+        def block(varying_leaves, indices):
             from jaxtrack import engine
 
+            given = iter(varying_leaves)
+            leaves = [shared[j] if j in shared else next(given) for j in range(len(self.map.like))]
             params, initial_state = jax.tree.unflatten(treedef, leaves)
             keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(np.uint32(seed)), i))(indices)
-            return engine.batch_rollout(loop, params, initial_state, keys, num_steps, params_axes=0, state_axes=0,
-                                        remat=False)[1]
+            return engine.batch_rollout(loop, params, initial_state, keys, num_steps, params_axes=axes[0],
+                                        state_axes=axes[1], remat=False)[1]
 
         return jax.jit(block)
 
@@ -760,8 +776,8 @@ class Sweep:
         import jax
 
         sharding = jax.sharding.SingleDeviceSharding(device)
-        leaves = [jax.ShapeDtypeStruct((self.batch,) + leaf.shape, leaf.dtype, sharding=sharding)
-                  for leaf in self.map.like]
+        leaves = [jax.ShapeDtypeStruct((self.batch,) + self.map.like[j].shape, self.map.like[j].dtype,
+                                       sharding=sharding) for j in self.map.varying]
         return leaves, jax.ShapeDtypeStruct((self.batch,), np.uint32, sharding=sharding)
 
     def compile(self, devices) -> float:
@@ -793,7 +809,7 @@ class Sweep:
         import jax
 
         leaves, lanes = self.block_inputs(indices)
-        leaves, lanes = jax.device_put((leaves, lanes), device)
+        leaves, lanes = jax.device_put(([leaves[j] for j in self.map.varying], lanes), device)
         return self._compiled[device](leaves, lanes)
 
     def rows(self, records, indices) -> dict[str, np.ndarray]:

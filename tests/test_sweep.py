@@ -253,6 +253,10 @@ def test_parameter_map_identity_and_affine_leaves():
 
     described = " ".join(sw.map.describe()["vehicle.mass"])
     assert "params.plant.mass (identity)" in described and "params.plant.yaw_inertia (affine)" in described
+    # only the leaves the parameter moves are batched inputs of the block executable; the rest are its constants
+    assert [sw.map.names[j] for j in sw.map.varying] == ["params.plant.mass", "params.plant.yaw_inertia"]
+    batched, _ = sw._specs(jax.local_devices()[0])
+    assert [spec.shape for spec in batched] == [(4,), (4,)]
     leaves, _ = sw.block_inputs(np.arange(4))
     for lane in range(4):
         direct = experiment.build_variant(sw.rollout_resolved(lane), sw.config_dir)
