@@ -314,6 +314,22 @@ def _parse_name(name: str, kind: tuning.LoopKind):
     return key, path, size, indices
 
 
+
+def _train_step_with_constants(problem, optimiser, base_params, initial_state):
+    """:func:`jaxtrack.tuning.train_step` jitted with the base parameters and the initial state as constants of the
+    executable: only the train state (the tuned raw values, the optimiser state, the key) is an argument, so that XLA
+    folds the arithmetic on every parameter that is neither tuned nor drawn per rollout (the sweep's blocks do the
+    same). Measured on ``tune_circle.toml`` (2026-12-18): at batch 64, the value and gradient of one batch took
+    1.256 / 1.318 / 1.269 s per call with them as arguments and 1.143 / 1.061 / 1.059 s as constants (alternating);
+    whole train steps 1.23–1.58 s against 1.11–1.20 s (two alternating 6-step runs). At the config's own batch of 4
+    the steps take the same 0.49 s either way. The tuned results move at rounding level (the bundled run's held-out
+    error after tuning 0.009061 → 0.009154 m, 82.3 → 82.2 % lower than before tuning)."""
+
+    def train_step(state):
+        return tuning.train_step.__wrapped__(problem, optimiser, state, base_params, initial_state)
+
+    return jax.jit(train_step)
+
 def _gains(cfg: dict, kind: tuning.LoopKind, base_params) -> tuning.Gains:
     names = cfg["tune"]["params"]
     scale = cfg["tune"]["start_scale"]
@@ -585,12 +601,12 @@ def optimise(setup: Setup, out: Path, *, resume: bool, progress=_stderr, warn=No
             state = restored.state
             previous_wall = float(restored.metadata.get("train_wall_s", 0.0))
             progress(f"tune: resuming from {restored.path.name} (step {restored.step})")
-    base_params, initial_state = built.params, built.initial_state
+    train_step = _train_step_with_constants(problem, optimiser, built.params, built.initial_state)
     if problem.devices == "all":
-        # Everything replicated over the devices from the first step on: the step's outputs come back that way, and
+        # The state replicated over the devices from the first step on: the step's outputs come back that way, and
         # inputs placed alike keep jit from compiling the step a second time (measured: 17.7 s at step 2 otherwise).
         replicated = jax.sharding.NamedSharding(engine.batch_mesh(), jax.sharding.PartitionSpec())
-        state, base_params, initial_state = jax.device_put((state, base_params, initial_state), replicated)
+        state = jax.device_put(state, replicated)
     start_step = int(state.step)
     _truncate_log(log_path, start_step)
     if start_step == 0:
@@ -604,7 +620,7 @@ def optimise(setup: Setup, out: Path, *, resume: bool, progress=_stderr, warn=No
     with open(log_path, "a") as log:
         while int(state.step) < total:
             tick = time.perf_counter()
-            state, info = tuning.train_step(problem, optimiser, state, base_params, initial_state)
+            state, info = train_step(state)
             info = {k: v.item() for k, v in jax.device_get(info).items()}
             step = int(state.step)
             step_wall = time.perf_counter() - tick
