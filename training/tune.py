@@ -314,7 +314,6 @@ def _parse_name(name: str, kind: tuning.LoopKind):
     return key, path, size, indices
 
 
-
 def _train_step_with_constants(problem, optimiser, base_params, initial_state):
     """:func:`jaxtrack.tuning.train_step` jitted with the base parameters and the initial state as constants of the
     executable: only the train state (the tuned raw values, the optimiser state, the key) is an argument, so that XLA
@@ -329,6 +328,7 @@ def _train_step_with_constants(problem, optimiser, base_params, initial_state):
         return tuning.train_step.__wrapped__(problem, optimiser, state, base_params, initial_state)
 
     return jax.jit(train_step)
+
 
 def _gains(cfg: dict, kind: tuning.LoopKind, base_params) -> tuning.Gains:
     names = cfg["tune"]["params"]
