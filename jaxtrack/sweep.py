@@ -554,9 +554,9 @@ class ParameterMap:
                         raise ConfigError(f"parameters: {', '.join(changed)} do not act independently on "
                                           f"{self.names[j]} (it is not a sum of affine terms); sweep them separately")
         self.bases = [np.stack([base[j] for base in bases]) for j in range(len(self.like))]
-        # Leaves that differ between rollouts: those a numeric parameter moves and those a choice rebuilds differently.
-        self.varying = sorted(set().union(*self.kinds.values()) | {
-            j for j, stacked in enumerate(self.bases) if not all(np.array_equal(b, stacked[0]) for b in stacked)})
+        # Leaves that differ between rollouts: those a choice builds differently, and those a numeric parameter moves.
+        self.rebuilt = [j for j, stacked in enumerate(self.bases) if not all(np.array_equal(b, stacked[0]) for b in stacked)]
+        self.varying = sorted(set().union(*self.kinds.values(), self.rebuilt))
         self.slopes = {path: {j: np.stack([s[j] for s in per_combo]) for j in per_combo[0]} if per_combo else {}
                        for path, per_combo in slopes.items()}
 
@@ -601,9 +601,8 @@ class ParameterMap:
     def describe(self) -> dict[str, list[str]]:
         """{path: ["params.plant.friction (identity)", ...]} for every swept parameter (choices: "rebuilt")."""
         out = {path: [f"{self.names[j]} ({kind})" for j, kind in kinds.items()] for path, kinds in self.kinds.items()}
-        varying = [j for j, stacked in enumerate(self.bases) if not all(np.array_equal(b, stacked[0]) for b in stacked)]
         for path in self.choices:
-            out[path] = [f"{self.names[j]} (one build per choice)" for j in varying]
+            out[path] = [f"{self.names[j]} (one build per choice)" for j in self.rebuilt]
         return out
 
     def leaves(self, combination: np.ndarray, numeric: dict[str, np.ndarray]) -> list[np.ndarray]:
