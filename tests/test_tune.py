@@ -440,10 +440,12 @@ def test_end_to_end_fine_tuning_descends_and_the_after_metrics_use_the_written_n
     problem, built = setup.problem, setup.built
     fixed = jax.random.key(42)
     state = tuning.init_state(problem, setup.optimiser, built.params, fixed)
+    # The driver's own step (base parameters and initial state as constants): the run below compiles the same
+    # program, which it then loads from the suite's compilation cache (tests/conftest.py).
+    train_step = tune._train_step_with_constants(problem, setup.optimiser, built.params, built.initial_state)
     losses = []
     for _ in range(setup.optimiser.steps):
-        state, info = tuning.train_step(problem, setup.optimiser, state._replace(key=fixed), built.params,
-                                        built.initial_state)
+        state, info = train_step(state._replace(key=fixed))
         losses.append(float(info["loss"]))
     assert all(np.isfinite(losses))
     assert losses[-1] < 0.92 * losses[0], losses
