@@ -52,13 +52,20 @@ def _dtype(resolved: dict):
     return jnp.float64 if resolved["experiment"]["dtype"] == "float64" else jnp.float32
 
 
-def _plant_and_sensors(resolved: dict):
-    dtype = _dtype(resolved)
-    vehicle = {k: v for k, v in resolved["vehicle"].items() if v is not None}
+def ground_coefficients(resolved: dict) -> dict:
+    """The ground of a tracked-vehicle variant: its ``terrain.surface`` preset's coefficients with the ``terrain``
+    overrides applied (friction μ [-], shear_modulus K [m], lateral_friction [-], rolling_resistance [-], ...)."""
     terrain = resolved["terrain"]
     ground = surface(terrain["surface"])._asdict()
     ground.update({k: v for k, v in terrain.items() if k != "surface" and v is not None})
-    plant_params = tracked.default_params(terrain["surface"], dtype, **vehicle, **ground)
+    return ground
+
+
+def _plant_and_sensors(resolved: dict):
+    dtype = _dtype(resolved)
+    vehicle = {k: v for k, v in resolved["vehicle"].items() if v is not None}
+    plant_params = tracked.default_params(resolved["terrain"]["surface"], dtype, **vehicle,
+                                          **ground_coefficients(resolved))
     if resolved["vehicle"]["yaw_inertia"] is None:
         m, length, width = vehicle["mass"], vehicle["contact_length"], vehicle["tread"]
         plant_params = plant_params._replace(yaw_inertia=jnp.asarray(m * (length**2 + width**2) / 12.0, dtype))
@@ -143,6 +150,48 @@ def tvnn_checkpoint_path(name: str, surface: str, config_dir: Path) -> Path:
     return checkpoint if checkpoint.is_absolute() else config_dir / checkpoint
 
 
+TVNN_GROUND_COEFFICIENTS = ("friction", "shear_modulus", "lateral_friction", "rolling_resistance")
+
+
+def tvnn_training_ground(checkpoint: Path) -> dict[str, tuple[float, float]]:
+    """{coefficient: (low, high)} of the ground a TVNN checkpoint was trained on: the ``[data]`` ranges of the
+    training config its ``tvnn.json`` records (``jaxtrack train-tvnn``); empty where it records none."""
+    try:
+        data = json.loads((Path(checkpoint) / "tvnn.json").read_text())["config"]["data"]
+        return {k: (float(data[k][0]), float(data[k][1])) for k in TVNN_GROUND_COEFFICIENTS if k in data}
+    except (OSError, ValueError, KeyError, TypeError, IndexError):
+        return {}
+
+
+def tvnn_training_box(resolved: dict, config_dir: Path) -> tuple[str, dict[str, tuple[float, float]]] | None:
+    """(checkpoint name, :func:`tvnn_training_ground`) of the TVNN a variant estimates v_x with; None where it uses
+    none (another controller kind, or ``controller.velocity_source = "encoder"``)."""
+    controller = resolved["controller"]
+    if controller.get("kind") != "position" or controller.get("velocity_source") != "tvnn":
+        return None
+    checkpoint = tvnn_checkpoint_path(controller["tvnn_checkpoint"], resolved["terrain"]["surface"], config_dir)
+    return checkpoint.name, tvnn_training_ground(checkpoint)
+
+
+def tvnn_ground_note(resolved: dict, config_dir: Path) -> str | None:
+    """One line where a variant estimates v_x with a TVNN trained on other ground than its own, else None.
+
+    The network's inputs carry the driving force but not the ground's K/μ, so off its training ground it predicts the
+    slip of the ground it knows (README, "three behaviours a sweep will show": the loose-ground network at μ = 0.8
+    under-reads v_x by 13 % and the circle's positioning error is 5× that at μ = 0.5)."""
+    box = tvnn_training_box(resolved, config_dir)
+    if box is None:
+        return None
+    name, ranges = box
+    ground = ground_coefficients(resolved)
+    outside = [f"terrain.{k} = {ground[k]:g} outside [{low:g}, {high:g}]"
+               for k, (low, high) in ranges.items() if not low <= ground[k] <= high]
+    if not outside:
+        return None
+    return (f"the TVNN {name!r} was trained on other ground ({'; '.join(outside)}): its v_x estimate is "
+            "extrapolated there (README, 'three behaviours a sweep will show')")
+
+
 def _build_position(resolved: dict, config_dir: Path) -> Built:
     """The position-control system of paper 1 (:mod:`jaxtrack.controllers.position`) on the tracked vehicle."""
     from jaxtrack.controllers import position
@@ -207,12 +256,17 @@ def _stack(trees):
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
 
 
+def config_directory(cfg: config_lib.Config) -> Path:
+    """The folder relative paths of ``cfg`` (TVNN checkpoints) resolve against: its file's, else the working one."""
+    return Path(cfg.source).resolve().parent if cfg.source != "<dict>" else Path.cwd()
+
+
 def run_variants(cfg: config_lib.Config):
     """Roll out all variants as one ``vmap`` batch. Returns (variant names, built of the first, Record (V, N, ...))."""
     if cfg.experiment["dtype"] == "float64":
         jax.config.update("jax_enable_x64", True)
     names = list(cfg.variants)
-    config_dir = Path(cfg.source).resolve().parent if cfg.source != "<dict>" else Path.cwd()
+    config_dir = config_directory(cfg)
     built = [build_variant(cfg.variants[name], config_dir, name) for name in names]
     first = built[0]
     params = _stack([b.params for b in built])
@@ -372,6 +426,10 @@ def run(cfg: config_lib.Config, out_dir: str | Path, *, figures: bool | None = N
     exp = cfg.experiment
     log(f"jaxtrack run: {exp['name']} — {len(cfg.variants)} variant(s) × {exp['duration']:g} s at "
         f"{exp['control_period'] * 1e3:g} ms ({exp['dtype']}), compiling and running ...")
+    for name, resolved in cfg.variants.items():
+        note = tvnn_ground_note(resolved, config_directory(cfg))
+        if note:
+            log(f"  note: variant {name!r}: {note}")
     start = time.perf_counter()
     names, first, records = run_variants(cfg)
     wall = time.perf_counter() - start

@@ -706,6 +706,35 @@ class Sweep:
         self.metric_names = self._metric_names()
         self._compiled: dict = {}
 
+    def tvnn_ground_note(self) -> str | None:
+        """One line counting the rollouts whose ground (the ``terrain`` coefficients after their draws) lies outside
+        the box their TVNN was trained on (:func:`jaxtrack.experiment.tvnn_training_box`); None if there are none."""
+        from jaxtrack import experiment
+
+        outside = np.zeros(self.rollouts, bool)
+        boxes = {}
+        for combination in np.unique(self.combination):  # the choices (surface, checkpoint) fix the network
+            members = np.flatnonzero(self.combination == combination)
+            resolved = self.rollout_resolved(int(members[0]))
+            box = experiment.tvnn_training_box(resolved, self.config_dir)
+            if box is None:
+                continue
+            name, ranges = box
+            base = experiment.ground_coefficients(resolved)
+            for key, (low, high) in ranges.items():
+                path = f"terrain.{key}"
+                values = self.values[path][members] if path in self.map.numeric else np.full(len(members), base[key])
+                off = (values < low) | (values > high)
+                outside[members] |= off
+                if off.any():
+                    boxes.setdefault(name, {})[path] = (low, high)
+        if not outside.any():
+            return None
+        where = "; ".join(f"{name}: " + ", ".join(f"{path} in [{low:g}, {high:g}]" for path, (low, high) in paths.items())
+                          for name, paths in boxes.items())
+        return (f"{int(outside.sum()):,} of {self.rollouts:,} rollouts lie outside the ground their TVNN was trained on "
+                f"({where}): their v_x estimate is extrapolated (README, 'three behaviours a sweep will show')")
+
     # -- building
 
     def _build(self, assignment: dict):
@@ -1093,6 +1122,9 @@ def run(cfg: SweepConfig, out_dir, *, resume: bool = False, figures: bool | None
         + f"; blocks of {sw.batch} on {len(devices)} device(s) ({devices[0].platform})")
     for path, leaves in sw.map.describe().items():
         log(f"  {path} -> {', '.join(leaves) or '(no leaf changes)'}")
+    note = sw.tvnn_ground_note()
+    if note:
+        log(f"  note: {note}")
     stats = {"chunks_run": todo, "compile_s": 0.0, "run_s": 0.0, "rollouts_per_s": None}
     if todo:
         stats["compile_s"] = sw.compile(devices)

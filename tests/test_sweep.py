@@ -270,6 +270,24 @@ def test_parameter_map_identity_and_affine_leaves():
         sweep_lib.Sweep(bad, log=lambda *_: None)
 
 
+def test_rollouts_off_their_tvnns_training_ground_are_counted():
+    """A circle sweep over surface presets and friction: the sweep's note counts the rollouts whose ground lies
+    outside the range their own surface's network was trained on (the friction ranges of experiments/tvnn_*.toml)."""
+    circle = REPO / "experiments" / "circle.toml"
+    spec = {"sweep": {"experiment": str(circle), "variant": "proposed", "rollouts": 40, "batch": 8, "chunk_size": 40,
+                      "seed": 1},
+            "parameters": {"terrain.surface": {"distribution": "choice", "values": ["loose_sand", "carpet", "concrete"]},
+                           "terrain.friction": {"distribution": "uniform", "low": 0.5, "high": 0.62}}}
+    sw = sweep_lib.Sweep(sweep_lib.resolve(spec, ["experiment.duration=0.1"]), log=lambda *_: None)
+    trained = {"loose_sand": (0.45, 0.55), "carpet": (0.55, 0.65), "concrete": (0.75, 0.85)}
+    expected = sum(not trained[surface][0] <= friction <= trained[surface][1] for surface, friction in
+                   zip(sw.values["terrain.surface"].tolist(), sw.values["terrain.friction"].tolist()))
+    assert 0 < expected < 40
+    note = sw.tvnn_ground_note()
+    assert note.startswith(f"{expected} of 40 rollouts lie outside the ground their TVNN was trained on") and "\n" not in note
+    assert "tvnn_concrete: terrain.friction in [0.75, 0.85]" in note
+
+
 # NaN injected into the last body velocity of every rollout with μ > 0.7, between the device and the table: the
 # sweep's own divergence check must flag exactly those (the executable is the reference's, from the cache).
 NAN_DRIVER = """

@@ -56,6 +56,27 @@ def test_shipped_checkpoint_loads_and_estimates_speed():
     assert 0.15 < estimate < 0.21
 
 
+def test_auto_networks_hold_their_presets_and_an_override_off_the_training_ground_is_named():
+    """``tvnn_checkpoint = "auto"`` gives each surface preset a network whose training ground (tvnn.json) holds the
+    preset's coefficients: no note. A friction the network was not trained on is named with its range, in one line;
+    the encoder estimate and the network fitted over all presets (``tvnn``, μ ∈ [0.3, 0.9]) need none."""
+    from jaxtrack import config as config_lib
+    from jaxtrack import experiment
+
+    circle = experiment.SHIPPED_EXPERIMENTS / "circle.toml"
+    for surface in experiment.TVNN_BY_SURFACE:
+        resolved = config_lib.load(circle, [f"terrain.surface={surface}"]).variants["proposed"]
+        assert experiment.tvnn_ground_note(resolved, circle.parent) is None, surface
+    off = config_lib.load(circle, ["terrain.friction=0.8"]).variants["proposed"]
+    note = experiment.tvnn_ground_note(off, circle.parent)
+    assert "'tvnn_loose_ground'" in note and "terrain.friction = 0.8 outside [0.45, 0.55]" in note
+    assert "shear_modulus" not in note and "\n" not in note
+    for remedy in ("controller.velocity_source=encoder", "controller.tvnn_checkpoint=tvnn"):
+        resolved = config_lib.load(circle, ["terrain.friction=0.8", remedy]).variants["proposed"]
+        assert experiment.tvnn_ground_note(resolved, circle.parent) is None, remedy
+    assert experiment.tvnn_training_ground(circle.parent / "no_such_network") == {}
+
+
 @pytest.mark.parametrize(
     "text, named",
     [
