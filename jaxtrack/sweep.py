@@ -1219,6 +1219,9 @@ def replay(sweep_dir, index: int, out_dir, *, figures: bool | None = None, log=p
     resolved = rollout_cfg.variants[sw.variant]
     if resolved != sw.rollout_resolved(index):
         raise JaxtrackError(f"rollout {index}: resolved config differs from the sweep's (internal error)")
+    note = experiment.tvnn_ground_note(resolved, sw.config_dir)
+    if note:
+        log(f"  note: rollout {index}: {note}")
     device = jax.local_devices()[0]
     start = time.perf_counter()
     sw.compile([device])
