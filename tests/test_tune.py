@@ -172,6 +172,24 @@ def test_a_run_split_over_the_devices_compiles_its_step_once(tmp_path, capsys, c
     assert [row["step"] for row in rows] == [1, 2, 3] and all(row["finite"] for row in rows)
 
 
+def test_draws_beyond_the_tvnns_training_ground_are_noted(setup, tmp_path):
+    """The module's draws (friction U(0.5, 0.7), K U(0.010, 0.017) m, rolling resistance U(0.04, 0.08)) reach past
+    the firm-ground network's training ranges (experiments/tvnn_firm_ground.toml: [0.55, 0.65], [0.011, 0.016],
+    [0.04, 0.07]; lateral friction [0.45, 0.6] is inside): one line names each; the network fitted over all presets
+    needs none."""
+    note = tune.tvnn_ground_note(setup)
+    assert "'tvnn_firm_ground'" in note and "\n" not in note
+    for part in ("terrain.friction drawn in [0.5, 0.7], trained on [0.55, 0.65]",
+                 "terrain.shear_modulus drawn in [0.01, 0.017], trained on [0.011, 0.016]",
+                 "terrain.rolling_resistance drawn in [0.04, 0.08], trained on [0.04, 0.07]"):
+        assert part in note, part
+    assert "lateral_friction" not in note
+    generic = _write_config(tmp_path / "generic.toml", batch=4).read_text().replace(
+        "controller.tvnn_checkpoint=tvnn_firm_ground", "controller.tvnn_checkpoint=tvnn")
+    (tmp_path / "generic.toml").write_text(generic)
+    assert tune.tvnn_ground_note(tune.prepare(tune.load_config(tmp_path / "generic.toml"))) is None
+
+
 @jax.custom_jvp
 def _poisoned_tangent(value, flag):
     """``value``, with a NaN tangent where ``flag`` (a rollout whose gradient overflowed, on purpose)."""

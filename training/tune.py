@@ -613,6 +613,9 @@ def optimise(setup: Setup, out: Path, *, resume: bool, progress=_stderr, warn=No
         log_path.write_text("")
     schedule = optimiser.schedule_fn()
     total = optimiser.steps
+    note = tvnn_ground_note(setup)  # after the checkpoint checks, which refuse bad input in one line
+    if note:
+        progress(f"tune: note: {note}")
     progress(f"tune: {total} steps × batch {problem.batch} × {problem.num_steps} control steps ({problem.mode} mode); "
              "compiling the train step ...")
     session_start = time.perf_counter()
@@ -659,6 +662,26 @@ def run(config_path: str, out: str, overrides=(), resume: bool = False, log=prin
         raise JaxtrackError(f"--out {str(out_dir)!r}: cannot create directory ({error.strerror})") from None
     document, _ = finish(setup, out_dir, resume=resume, log=log, progress=progress, command_start=command_start)
     return document
+
+
+def tvnn_ground_note(setup: Setup) -> str | None:
+    """One line where the drawn grounds reach outside the ranges the variant's TVNN was trained on (its
+    ``tvnn.json``, :func:`jaxtrack.experiment.tvnn_training_box`), else None: the tuned gains then also compensate
+    the network's extrapolation there (README, "three behaviours a sweep will show")."""
+    from jaxtrack import experiment as experiment_lib
+
+    config_dir = resolve_path(setup.cfg, setup.cfg["tune"]["experiment"]).resolve().parent
+    box = experiment_lib.tvnn_training_box(setup.resolved, config_dir)
+    if box is None:
+        return None
+    name, ranges = box
+    drawn = {field: (low, high) for field, low, high in setup.problem.distribution.terrain}
+    outside = [f"terrain.{key} drawn in [{drawn[key][0]:g}, {drawn[key][1]:g}], trained on [{low:g}, {high:g}]"
+               for key, (low, high) in ranges.items() if key in drawn and (drawn[key][0] < low or drawn[key][1] > high)]
+    if not outside:
+        return None
+    return (f"the TVNN {name!r} was trained on narrower ground ({'; '.join(outside)}): its v_x estimate is "
+            "extrapolated on part of the draws")
 
 
 def finish(setup: Setup, out_dir: Path, *, resume: bool, log=print, progress=_stderr, command_start=None,
