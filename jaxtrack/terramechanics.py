@@ -377,11 +377,20 @@ def contact_forces(soil_params: SoilParams, wheel_params: WheelParams, entry_ang
     lateral_shear = strength * _odd_janosi(lateral_displacement, lateral_modulus)
 
     area = radius * width
+    # The four integrands stacked and summed over the nodes in one reduction: XLA:CPU hands such sums to YNNPACK
+    # fusions, which read node arrays the kernels before them wrote to memory, and now sums all four in one of them
+    # (the optimised rover loop has 16 YNNPACK fusions instead of 20, the quadrature's with (..., 4) outputs). On the
+    # rover loop, forward, two host devices, alternating runs (2026-12-23, AMD EPYC VM), batch 1024 5,675 and 5,446
+    # against 4,875 and 4,224 steps/s; batch 4096 4,680 and 5,436 against 4,006 and 4,121. Same sums up to the
+    # reduction's rounding order (float64 rover states within 7e-16 over 50 steps).
+    integrands = jnp.stack([normal * cos_theta + shear * sin_theta, shear * cos_theta - normal * sin_theta, shear,
+                            lateral_shear])
+    sums = jnp.sum(weight * integrands, axis=-1)
     return ContactForces(
-        vertical_force=area * jnp.sum(weight * (normal * cos_theta + shear * sin_theta)),
-        drawbar_pull=area * jnp.sum(weight * (shear * cos_theta - normal * sin_theta)),
-        torque=area * radius * jnp.sum(weight * shear),
-        lateral_force=-area * jnp.sum(weight * lateral_shear),
+        vertical_force=area * sums[0],
+        drawbar_pull=area * sums[1],
+        torque=area * radius * sums[2],
+        lateral_force=-area * sums[3],
     )
 
 
