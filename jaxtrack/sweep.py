@@ -25,8 +25,10 @@ Sweep config (TOML; ``experiments/sweep_circle.toml``)::
     #   "grid":      low, high, num: a full factorial grid over all grid parameters, in the order written, the
     #                last one fastest; rollout i takes grid point i mod (grid size)
 
-``--set sweep.rollouts=64`` and ``--set parameters.terrain.friction.high=0.8`` override the sweep config; any other
-``--set section.key=value`` is appended to ``experiment_overrides``. Unknown keys, empty ranges, bad counts, unknown
+``--set sweep.rollouts=64`` and ``--set parameters.terrain.friction.high=0.8`` (or with the key quoted as the config
+writes it, ``parameters."terrain.friction".high=0.8``) override the sweep config; a parameter the config does not
+have needs its ``distribution`` set too. Any other ``--set section.key=value`` is appended to
+``experiment_overrides``. Unknown keys, empty ranges, bad counts, unknown
 parameter paths and out-of-range sampled values raise one-line :class:`~jaxtrack.errors.ConfigError` s naming the
 key (exit code 2 from the CLI).
 
@@ -215,6 +217,9 @@ def _check_parameter(path: str, spec: dict) -> dict:
     if len(path.split(".")) != 2 or not all(path.split(".")):
         raise ConfigError(f"{where}: expected an experiment config key 'section.key' (e.g. terrain.friction)")
     kind = spec.get("distribution")
+    if kind is None:  # e.g. --set parameters.P.low=... for a P the sweep config does not have
+        raise ConfigError(f"{where}.distribution: required, one of {', '.join(DISTRIBUTIONS)} ({path} is not a "
+                          "parameter of the sweep config)")
     if kind not in DISTRIBUTIONS:
         raise ConfigError(f"{where}.distribution = {kind!r}: allowed values are {', '.join(DISTRIBUTIONS)}")
     required, optional = DISTRIBUTIONS[kind]
@@ -268,7 +273,9 @@ def _route_override(text: str, sweep: dict, parameters: dict) -> None:
             raise ConfigError(f"--set {path}: unknown key 'sweep.{key}'; allowed: {', '.join(SWEEP_DEFAULTS)}")
         sweep[key] = value
     elif path.startswith("parameters."):
-        parts = path.split(".")
+        parts = _dotted_key_parts(path)
+        if parts[0] == "parameters" and len(parts) == 3 and len(parts[1].split(".")) == 2:
+            parts = [parts[0], *parts[1].split("."), parts[2]]  # parameters."terrain.friction".high, as in TOML
         if len(parts) != 4:
             raise ConfigError(f"--set {path}: expected parameters.SECTION.KEY.FIELD "
                               "(e.g. parameters.terrain.friction.high)")
@@ -276,6 +283,20 @@ def _route_override(text: str, sweep: dict, parameters: dict) -> None:
     else:
         sweep.setdefault("experiment_overrides", list(SWEEP_DEFAULTS["experiment_overrides"]))
         sweep["experiment_overrides"] = [*sweep["experiment_overrides"], text]
+
+
+def _dotted_key_parts(path: str) -> list[str]:
+    """The parts of a TOML dotted key: ``parameters."terrain.friction".high`` -> [parameters, terrain.friction,
+    high] (quoted parts keep their dots); a path TOML does not accept as a key is split at every dot."""
+    try:
+        table = tomllib.loads(f"{path} = 0")
+    except tomllib.TOMLDecodeError:
+        return path.split(".")
+    parts = []
+    while isinstance(table, dict) and len(table) == 1:
+        (key, table), = table.items()
+        parts.append(key)
+    return parts
 
 
 def resolve(data: dict, overrides=(), source: str = "<dict>", base_dir: Path | None = None) -> SweepConfig:

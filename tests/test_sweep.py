@@ -240,6 +240,27 @@ def test_bad_overrides(tmp_path, capsys):
         assert len(message.splitlines()) == 1 and named in message
 
 
+def test_parameter_overrides_accept_the_toml_quoted_key_and_name_a_missing_distribution():
+    """``--set parameters."terrain.friction".high=0.8`` (the key as the config file writes it) is the same override
+    as ``parameters.terrain.friction.high=0.8``; a field set for a parameter the sweep config does not have names the
+    missing distribution instead of reporting ``distribution = None``."""
+    import tomllib
+
+    data = tomllib.loads(SWEEP_TOML)
+    quoted = sweep_lib.resolve(data, ['parameters."terrain.friction".high=0.8'])
+    plain = sweep_lib.resolve(data, ["parameters.terrain.friction.high=0.8"])
+    assert quoted.parameters == plain.parameters
+    assert plain.parameters["terrain.friction"] == {"distribution": "uniform", "low": 0.3, "high": 0.8}
+    with pytest.raises(sweep_lib.ConfigError) as error:
+        sweep_lib.resolve(data, ["parameters.terrain.rolling_resistance.low=0.1"])
+    message = str(error.value)
+    assert "\n" not in message and "parameters.terrain.rolling_resistance.distribution: required" in message
+    added = sweep_lib.resolve(data, ["parameters.terrain.rolling_resistance.low=0.05",
+                                     "parameters.terrain.rolling_resistance.high=0.1",
+                                     'parameters."terrain.rolling_resistance".distribution="uniform"'])
+    assert added.parameters["terrain.rolling_resistance"] == {"distribution": "uniform", "low": 0.05, "high": 0.1}
+
+
 def test_parameter_map_identity_and_affine_leaves():
     """vehicle.mass enters the mass leaves as itself and the default yaw inertia m (L² + W²)/12 affinely; a swept
     key that changes the number of steps is refused."""
