@@ -404,6 +404,12 @@ class Gains:
             loop_params = set_path(loop_params, spec.path, new)
         return loop_params
 
+    def finite(self, raw):
+        """() bool: every constrained gain is finite (an exp transform overflows to inf from a raw value of ~89 in
+        float32, ~710 in float64: an update that large, e.g. from an absurd learning rate, is rejected)."""
+        checks = [jnp.all(jnp.isfinite(constrain(spec, raw[spec.name]))) for spec in self.specs]
+        return functools.reduce(jnp.logical_and, checks, jnp.asarray(True))
+
     def values(self, raw) -> dict:
         """{name: float or list of floats} of the constrained gains (for logs and outputs)."""
         out = {}
@@ -424,6 +430,11 @@ class NetworkWeights:
 
     def apply(self, loop_params, raw):
         return set_path(loop_params, self.path, raw)
+
+    def finite(self, raw):
+        """() bool: every weight is finite."""
+        checks = [jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(raw)]
+        return functools.reduce(jnp.logical_and, checks, jnp.asarray(True))
 
     def values(self, raw) -> dict:
         leaves = jax.tree.leaves(raw)
@@ -700,20 +711,34 @@ def init_state(problem: Problem, optimiser: OptimiserSpec, base_params, key) -> 
     return TrainState(raw, optimiser.build().init(raw), key, jnp.zeros((), jnp.int32))
 
 
+def keep_finite_update(parameterisation, before, after):
+    """(raw, opt_state, accepted): ``after`` = (raw, optimiser state) if every value ``parameterisation`` makes of
+    its raw parameters is finite, else ``before`` (elementwise selects: ``after`` bitwise when accepted)."""
+    accepted = parameterisation.finite(after[0])
+    raw, opt_state = jax.tree.map(lambda new, old: jnp.where(accepted, new, old), after, before)
+    return raw, opt_state, accepted
+
+
 @functools.partial(jax.jit, static_argnames=("problem", "optimiser"))
 def train_step(problem: Problem, optimiser: OptimiserSpec, state: TrainState, base_params, initial_state):
     """One optimiser step on a fresh randomised batch. Returns (new state, info of the batch *before* the update:
-    loss, grad_norm (before clipping), finite, mean tracking/effort/velocity terms, worst rollout loss)."""
+    loss, grad_norm (before clipping), finite, rejected, mean tracking/effort/velocity terms, worst rollout loss).
+
+    A non-finite loss or gradient gives no update (``optax.apply_if_finite``). A finite update that would make a
+    tuned value non-finite (a log-parametrised gain overflowing to inf after a huge step) is rejected too: the
+    parameters and the optimiser state stay those before the step, and ``info["rejected"]`` is set."""
     key, batch_key = jax.random.split(state.key)
     (value, aux), gradient = objective_and_gradient(problem, state.raw, base_params, initial_state, batch_key)
     grad_norm = optax.tree.norm(gradient)
     updates, opt_state = optimiser.build().update(gradient, state.opt_state, state.raw)
-    raw = optax.apply_updates(state.raw, updates)
+    raw, opt_state, accepted = keep_finite_update(problem.parameterisation, (state.raw, state.opt_state),
+                                                  (optax.apply_updates(state.raw, updates), opt_state))
     terms = aux["terms"]
     info = {
         "loss": value,
         "grad_norm": grad_norm,
         "finite": jnp.isfinite(value) & jnp.isfinite(grad_norm),
+        "rejected": ~accepted,
         "tracking": jnp.mean(terms.tracking),
         "effort": jnp.mean(terms.effort),
         "velocity": jnp.mean(terms.velocity),

@@ -382,6 +382,35 @@ output = {json.dumps(str(ROOT / "experiments" / "tvnn_firm_ground"))}
     assert code == 2 and "--end-to-end" in capsys.readouterr().err
 
 
+def test_an_update_that_would_make_a_gain_infinite_is_rejected():
+    """A finite Adam step of a huge learning rate moves a log-parametrised gain's raw value to ~1e9, whose gain is
+    inf: ``train_step``'s guard keeps the parameters and the optimiser state before the step (and says so), while an
+    ordinary step is taken bitwise. (Before the guard, ``--set optimiser.learning_rate=1e9`` ended a run with
+    ``position_p = [inf, inf]`` in its tuned.toml.)"""
+    import optax
+
+    gains = tuning.Gains((
+        tuning.GainSpec("controller.force_p", "controller.force_p", ("controller", "force_p"), None, "log", None,
+                        None, (2.0,)),
+        tuning.GainSpec("controller.force_i", "controller.force_i", ("controller", "force_i"), None, "box", 1.0,
+                        3.0, (2.0,)),
+    ))
+    raw = {"controller.force_p": jnp.log(jnp.float32(2.0)), "controller.force_i": jnp.float32(0.0)}
+    gradient = {"controller.force_p": jnp.float32(-1.0), "controller.force_i": jnp.float32(0.5)}
+    for learning_rate, accept in ((0.05, True), (1e9, False)):
+        optimiser = tuning.OptimiserSpec(learning_rate, steps=10).build()
+        opt_state = optimiser.init(raw)
+        updates, new_opt_state = optimiser.update(gradient, opt_state, raw)
+        stepped = optax.apply_updates(raw, updates)
+        assert all(np.isfinite(float(v)) for v in stepped.values())  # the update itself is finite
+        kept_raw, kept_state, accepted = tuning.keep_finite_update(gains, (raw, opt_state), (stepped, new_opt_state))
+        assert bool(accepted) == accept and bool(gains.finite(stepped)) == accept
+        want_raw, want_state = (stepped, new_opt_state) if accept else (raw, opt_state)
+        for got, want in zip(jax.tree.leaves((kept_raw, kept_state)), jax.tree.leaves((want_raw, want_state))):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        assert all(np.isfinite(v) for v in np.ravel(list(gains.values(kept_raw).values())))
+
+
 def test_constraints_are_reparametrised_and_cvar_takes_the_worst_rollouts():
     specs = [
         tuning.GainSpec("a", "controller.force_p", ("controller", "force_p"), None, "log", None, None, (0.2,)),

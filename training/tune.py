@@ -633,17 +633,22 @@ def optimise(setup: Setup, out: Path, *, resume: bool, progress=_stderr, warn=No
                       "step_s": step_wall}
             if "dropped" in info:
                 record["dropped"] = int(info["dropped"])
+            if info["rejected"]:
+                record["rejected"] = True
             log.write(json.dumps(record) + "\n")
             log.flush()
             progress(f"tune {step:5d}/{total}  loss {info['loss']:.6g}  |grad| {info['grad_norm']:.3g}  "
                      f"lr {record['learning_rate']:.3g}  tracking {info['tracking']:.4g} "
                      f"{setup.kind.tracking_unit}  {step_wall:.2f} s"
                      + (f"  dropped {record['dropped']}/{problem.batch}" if record.get("dropped") else "")
-                     + ("" if info["finite"] else "  (non-finite: update skipped)"))
-            non_finite = 0 if info["finite"] else non_finite + 1
+                     + ("" if info["finite"] else "  (non-finite: update skipped)")
+                     + ("  (update rejected: a tuned value would be non-finite)" if info["rejected"] and info["finite"]
+                        else ""))
+            non_finite = 0 if info["finite"] and not info["rejected"] else non_finite + 1
             if non_finite >= 20:
                 raise JaxtrackError(f"tuning diverged: 20 consecutive steps (to step {step}) with a non-finite loss "
-                                    "or gradient; lower optimiser.learning_rate or the gains' constraints")
+                                    "or gradient or an update that would make a tuned value non-finite; lower "
+                                    "optimiser.learning_rate or the gains' constraints")
             if step % cfg["checkpoint"]["every"] == 0 or step == total:
                 wall = previous_wall + time.perf_counter() - session_start
                 manager.save(step, state, {"train_wall_s": wall})
@@ -725,7 +730,8 @@ def finish(setup: Setup, out_dir: Path, *, resume: bool, log=print, progress=_st
         b, a = before.get("positioning_error"), after.get("positioning_error")
         if isinstance(b, dict) and isinstance(a, dict) and b["mean"] and a["mean"] is not None:
             log(f"held-out mean positioning error: {b['mean']:.4g} m before, {a['mean']:.4g} m after "
-                f"({100 * (1 - a['mean'] / b['mean']):+.1f} % lower)")
+                + (f"({100 * (1 - a['mean'] / b['mean']):.1f} % lower)" if a["mean"] <= b["mean"]
+                   else f"({100 * (a['mean'] / b['mean'] - 1):.1f} % higher)"))
     if "set" in document:
         log(f"tuned gains: {document['set']}")
     log(f"wrote {out_dir / 'tune.json'} ({document['wall_s']:.1f} s)")
