@@ -411,12 +411,28 @@ def defaults(kind: str = "crawler_velocity") -> dict[str, dict[str, Any]]:
     return {section: {key: f.default for key, f in fields.items()} for section, fields in schema(kind).items()}
 
 
+def _unquoted_key(path: str) -> str:
+    """A TOML dotted key with its quoted parts unquoted: ``variants."concrete".terrain.surface`` ->
+    ``variants.concrete.terrain.surface``, ``parameters."terrain.friction".high`` -> ``parameters.terrain.friction.high``
+    (the keys as a config file may spell them); a path TOML does not read as a key is returned as it is."""
+    try:
+        table = tomllib.loads(f"{path} = 0")
+    except tomllib.TOMLDecodeError:
+        return path
+    parts = []
+    while isinstance(table, dict) and len(table) == 1:
+        (key, table), = table.items()
+        parts.append(key)
+    return ".".join(parts)
+
+
 def parse_override(text: str) -> tuple[str, Any]:
-    """Parse ``section.key=value`` (value as TOML, else as a plain string)."""
+    """Parse ``section.key=value`` (value as TOML, else as a plain string; the key may quote its parts as TOML
+    does, ``"section".key``)."""
     if "=" not in text:
         raise ConfigError(f"--set {text!r}: expected section.key=value")
     path, raw = text.split("=", 1)
-    path, raw = path.strip(), raw.strip()
+    path, raw = _unquoted_key(path.strip()), raw.strip()
     if not path:
         raise ConfigError(f"--set {text!r}: empty key")
     try:

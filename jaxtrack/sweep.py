@@ -273,9 +273,7 @@ def _route_override(text: str, sweep: dict, parameters: dict) -> None:
             raise ConfigError(f"--set {path}: unknown key 'sweep.{key}'; allowed: {', '.join(SWEEP_DEFAULTS)}")
         sweep[key] = value
     elif path.startswith("parameters."):
-        parts = _dotted_key_parts(path)
-        if parts[0] == "parameters" and len(parts) == 3 and len(parts[1].split(".")) == 2:
-            parts = [parts[0], *parts[1].split("."), parts[2]]  # parameters."terrain.friction".high, as in TOML
+        parts = path.split(".")  # parse_override has unquoted parameters."terrain.friction".high
         if len(parts) != 4:
             raise ConfigError(f"--set {path}: expected parameters.SECTION.KEY.FIELD "
                               "(e.g. parameters.terrain.friction.high)")
@@ -283,20 +281,6 @@ def _route_override(text: str, sweep: dict, parameters: dict) -> None:
     else:
         sweep.setdefault("experiment_overrides", list(SWEEP_DEFAULTS["experiment_overrides"]))
         sweep["experiment_overrides"] = [*sweep["experiment_overrides"], text]
-
-
-def _dotted_key_parts(path: str) -> list[str]:
-    """The parts of a TOML dotted key: ``parameters."terrain.friction".high`` -> [parameters, terrain.friction,
-    high] (quoted parts keep their dots); a path TOML does not accept as a key is split at every dot."""
-    try:
-        table = tomllib.loads(f"{path} = 0")
-    except tomllib.TOMLDecodeError:
-        return path.split(".")
-    parts = []
-    while isinstance(table, dict) and len(table) == 1:
-        (key, table), = table.items()
-        parts.append(key)
-    return parts
 
 
 def resolve(data: dict, overrides=(), source: str = "<dict>", base_dir: Path | None = None) -> SweepConfig:

@@ -86,6 +86,11 @@ def test_set_parses_toml_values_and_plain_strings():
     assert config.parse_override("terrain.surface=loose_sand") == ("terrain.surface", "loose_sand")
     assert config.parse_override("controller.kp=3") == ("controller.kp", 3)
     assert config.parse_override('experiment.name="a b"') == ("experiment.name", "a b")
+    # keys quoted as TOML writes them (a config's [variants."concrete"] or [parameters."terrain.friction"])
+    assert config.parse_override('variants."concrete".terrain.surface=carpet') == (
+        "variants.concrete.terrain.surface", "carpet")
+    assert config.parse_override('parameters."terrain.friction".high=0.8') == ("parameters.terrain.friction.high", 0.8)
+    assert config.parse_override("controller.position_p[0]=2") == ("controller.position_p[0]", 2)  # not a TOML key
     with pytest.raises(ConfigError, match="section.key=value"):
         config.parse_override("controller.kp")
 
