@@ -354,6 +354,12 @@ class GainSpec(NamedTuple):
     start: tuple[float, ...]
 
 
+def _all_finite(tree):
+    """() bool: every element of every leaf of ``tree`` is finite."""
+    return functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(tree)],
+                            jnp.asarray(True))
+
+
 def constrain(spec: GainSpec, raw):
     """Gain value(s) from the unconstrained ``raw`` (module docstring)."""
     if spec.transform == "log":
@@ -407,8 +413,7 @@ class Gains:
     def finite(self, raw):
         """() bool: every constrained gain is finite (an exp transform overflows to inf from a raw value of ~89 in
         float32, ~710 in float64: an update that large, e.g. from an absurd learning rate, is rejected)."""
-        checks = [jnp.all(jnp.isfinite(constrain(spec, raw[spec.name]))) for spec in self.specs]
-        return functools.reduce(jnp.logical_and, checks, jnp.asarray(True))
+        return _all_finite([constrain(spec, raw[spec.name]) for spec in self.specs])
 
     def values(self, raw) -> dict:
         """{name: float or list of floats} of the constrained gains (for logs and outputs)."""
@@ -433,8 +438,7 @@ class NetworkWeights:
 
     def finite(self, raw):
         """() bool: every weight is finite."""
-        checks = [jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(raw)]
-        return functools.reduce(jnp.logical_and, checks, jnp.asarray(True))
+        return _all_finite(raw)
 
     def values(self, raw) -> dict:
         leaves = jax.tree.leaves(raw)

@@ -642,8 +642,7 @@ def optimise(setup: Setup, out: Path, *, resume: bool, progress=_stderr, warn=No
                      f"{setup.kind.tracking_unit}  {step_wall:.2f} s"
                      + (f"  dropped {record['dropped']}/{problem.batch}" if record.get("dropped") else "")
                      + ("" if info["finite"] else "  (non-finite: update skipped)")
-                     + ("  (update rejected: a tuned value would be non-finite)" if info["rejected"] and info["finite"]
-                        else ""))
+                     + ("  (update rejected: a tuned value would be non-finite)" if info["rejected"] else ""))
             non_finite = 0 if info["finite"] and not info["rejected"] else non_finite + 1
             if non_finite >= 20:
                 raise JaxtrackError(f"tuning diverged: 20 consecutive steps (to step {step}) with a non-finite loss "
