@@ -53,8 +53,14 @@ Non-smooth points (and the derivative used there):
   * θ_m/θ₁ = c₁ + c₂ s is clipped to [0.01, 0.99] (flat gradient outside; :func:`validate_operating_point` keeps
     inputs inside).
 
-All functions take one wheel (scalar load and slip); batch with ``jax.vmap`` at the call site. Everything follows the
-floating dtype of the inputs (float32 or float64).
+The wheel–soil functions (:func:`contact_forces`, :func:`entry_angle`, :func:`wheel_forces`) take one wheel's load,
+slip, slip angle and entry angle as scalars or as arrays of any one shape (broadcast together; the quadrature nodes
+are a trailing axis inside), with scalar soil and wheel parameters: each element is an independent wheel, whose
+results depend on its own inputs only. A batch of soils is batched with ``jax.vmap`` at the call site. Why both:
+the rover evaluates its three wheels in two contact geometries at once as one (3, 2) array rather than as two
+nested ``vmap`` levels, each of which would batch the entry-angle iteration's ``while`` body once more at trace
+time (2026-12-23: rover closed-loop forward trace, the gradient's trace and compile; see ``jaxtrack.plants.rover``).
+Everything follows the floating dtype of the inputs (float32 or float64).
 """
 
 from __future__ import annotations
@@ -323,20 +329,24 @@ def contact_forces(soil_params: SoilParams, wheel_params: WheelParams, entry_ang
     Args:
       soil_params: :class:`SoilParams` (SI), unbatched.
       wheel_params: :class:`WheelParams` [m].
-      entry_angle: θ₁ [rad], scalar, in (0, π/2].
-      slip: s [-], scalar, in [−0.9, 1] (driving ≥ 0, skidding < 0).
-      slip_angle: β [rad], scalar; only the lateral force depends on it.
+      entry_angle: θ₁ [rad], in (0, π/2].
+      slip: s [-], in [−0.9, 1] (driving ≥ 0, skidding < 0).
+      slip_angle: β [rad]; only the lateral force depends on it.
+      The three are scalars or arrays broadcast to one shape S, one wheel per element (module docstring).
 
     Returns:
-      :class:`ContactForces` (F_z [N], F_DP [N], T [N m], F_y [N]) of the integrals in the module docstring,
-      paper 2 eq. (6) for F_DP, each region by the graded Gauss–Legendre rule.
+      :class:`ContactForces` (F_z [N], F_DP [N], T [N m], F_y [N]), each of shape S, of the integrals in the module
+      docstring, paper 2 eq. (6) for F_DP, each region by the graded Gauss–Legendre rule.
     """
     dtype = _common_dtype(soil_params, wheel_params, entry_angle, slip, slip_angle)
     soil_params, wheel_params = _cast(soil_params, dtype), _cast(wheel_params, dtype)
-    theta1, slip, slip_angle = (jnp.asarray(x, dtype) for x in (entry_angle, slip, slip_angle))
+    theta1, slip, slip_angle = jnp.broadcast_arrays(*(jnp.asarray(x, dtype) for x in (entry_angle, slip, slip_angle)))
     radius, width = wheel_params.radius, wheel_params.width
     grading = jnp.asarray(_GRADING, dtype)
     weights = jnp.asarray(_GRADED_WEIGHTS, dtype)
+
+    def nodes(x):  # a per-wheel value (shape S) against the trailing node axis
+        return jnp.expand_dims(x, -1)
 
     exponent = sinkage_exponent(soil_params, slip)
     stiffness = (soil_params.k_c / width + soil_params.k_phi) * radius**exponent  # K_s r^n
@@ -346,34 +356,34 @@ def contact_forces(soil_params: SoilParams, wheel_params: WheelParams, entry_ang
     front_span = theta1 - theta_m
 
     # Front region: θ = θ₁ − δ with δ = (θ₁ − θ_m) ψ(u); rear: θ = θ₂ + (θ_m − θ₂) ψ(u), equivalent front offset
-    # δ_eq = (θ₁ − θ_m) ψ(u). In both, σ = K_s r^n (cos(θ₁ − δ) − cos θ₁)^n.
-    offset = front_span * grading
-    theta = jnp.concatenate([theta1 - offset, theta2 + (theta_m - theta2) * grading])
-    weight = jnp.concatenate([front_span * weights, (theta_m - theta2) * weights])
+    # δ_eq = (θ₁ − θ_m) ψ(u). In both, σ = K_s r^n (cos(θ₁ − δ) − cos θ₁)^n. Node arrays: shape S + (2 × nodes,).
+    offset = nodes(front_span) * grading
+    theta = jnp.concatenate([nodes(theta1) - offset, nodes(theta2) + nodes(theta_m - theta2) * grading], axis=-1)
+    weight = jnp.concatenate([nodes(front_span) * weights, nodes(theta_m - theta2) * weights], axis=-1)
     # Sines and cosines by fastmath (vectorised on XLA:CPU, where jnp.sin/cos are scalar calls; within 2 ulps on
     # these angles, |θ| ≤ π/2). The front and rear stresses share the offsets, so sin(θ₁ − δ/2) and sin(δ/2) are
     # evaluated once per node pair.
-    sin_mid, cos_mid = fastmath.sincos(theta1 - 0.5 * offset)
+    sin_mid, cos_mid = fastmath.sincos(nodes(theta1) - 0.5 * offset)
     sin_half = fastmath.sin(0.5 * offset)
-    cosine_gap = jnp.concatenate([2.0 * sin_mid * sin_half] * 2)  # cos(θ₁ − δ) − cos θ₁, front and rear
+    cosine_gap = jnp.concatenate([2.0 * sin_mid * sin_half] * 2, axis=-1)  # cos(θ₁ − δ) − cos θ₁, front and rear
     cosine_gap = jnp.maximum(cosine_gap, jnp.finfo(dtype).tiny)
-    normal = stiffness * fastmath.positive_power(cosine_gap, exponent)
+    normal = nodes(stiffness) * fastmath.positive_power(cosine_gap, nodes(exponent))
 
     # Shear displacement (θ₁ − θ computed from the node offsets: exact near θ₁, no cancellation).
-    travelled = jnp.concatenate([offset, theta1 - theta[QUADRATURE_NODES:]])  # θ₁ − θ
+    travelled = jnp.concatenate([offset, nodes(theta1) - theta[..., QUADRATURE_NODES:]], axis=-1)  # θ₁ − θ
     sin_theta, cos_theta = fastmath.sincos(theta)
     sine_gap = jnp.concatenate(
-        [2.0 * cos_mid * sin_half, fastmath.sin(theta1) - sin_theta[QUADRATURE_NODES:]]
+        [2.0 * cos_mid * sin_half, nodes(fastmath.sin(theta1)) - sin_theta[..., QUADRATURE_NODES:]], axis=-1
     )  # sin θ₁ − sin θ
     driving = slip >= 0
     # v_x/(rω): 1 − s when driving, 1/(1 + s) when skidding (both branches finite on the validated slip range).
     speed_ratio = jnp.where(driving, 1.0 - slip, 1.0 / jnp.where(driving, 1.0, 1.0 + slip))
-    displacement = radius * (travelled - speed_ratio * sine_gap)
+    displacement = radius * (travelled - nodes(speed_ratio) * sine_gap)
     strength = soil_params.c + normal * jnp.tan(soil_params.phi)
     shear = strength * _odd_janosi(displacement, soil_params.K)
 
     lateral_modulus = jnp.where(soil_params.K_y > 0, soil_params.K_y, soil_params.K)
-    lateral_displacement = radius * travelled * jnp.tan(slip_angle) * speed_ratio
+    lateral_displacement = radius * travelled * nodes(jnp.tan(slip_angle)) * nodes(speed_ratio)
     lateral_shear = strength * _odd_janosi(lateral_displacement, lateral_modulus)
 
     area = radius * width
@@ -384,7 +394,7 @@ def contact_forces(soil_params: SoilParams, wheel_params: WheelParams, entry_ang
     # against 4,875 and 4,224 steps/s; batch 4096 4,680 and 5,436 against 4,006 and 4,121. Same sums up to the
     # reduction's rounding order (float64 rover states within 7e-16 over 50 steps).
     integrands = jnp.stack([normal * cos_theta + shear * sin_theta, shear * cos_theta - normal * sin_theta, shear,
-                            lateral_shear])
+                            lateral_shear])  # (4,) + S + (2 × nodes,): each sum's outputs contiguous
     sums = jnp.sum(weight * integrands, axis=-1)
     return ContactForces(
         vertical_force=area * sums[0],
@@ -422,7 +432,7 @@ def _safeguarded_newton(residual, guess):
     the stop used alone before). Newton converges quadratically here, so the step before a 4-ulp step is already at
     rounding level: the result is as accurate as the fixed point's (``tests/test_wheel_soil.py``, against the
     float64 root), and from Bekker's guess a 4096-batch of rover operating points needs at most 6 trips instead of
-    10, in float32 and in float64. The loop runs while any element (under ``vmap``: any wheel of any
+    10, in float32 and in float64. The loop runs while any element (any wheel of the array, and under ``vmap`` of any
     rollout) still moves; an element's result depends on its own iterates only, so it is the same in any batch."""
     one = jnp.ones_like(guess)
     tolerance_factor = ENTRY_TOLERANCE_ULPS * jnp.finfo(jnp.result_type(guess)).eps
@@ -456,7 +466,7 @@ def _safeguarded_newton(residual, guess):
     # that turns batched in the body makes JAX batch the body a second time (rover forward trace 6.5 s -> 5.3 s).
     zero = jnp.where(jnp.isnan(guess), 0.0, 0.0).astype(guess.dtype)
     start = (guess, zero, zero + MAX_ENTRY_ANGLE, zero != 0.0)
-    _, (root, *_), _ = jax.lax.while_loop(unfinished, pair, (jnp.zeros((), jnp.int32), start, zero == 0.0))
+    _, (root, *_), _ = jax.lax.while_loop(unfinished, pair, (jnp.zeros((), jnp.int32), start, jnp.any(zero == 0.0)))
     return root
 
 
@@ -465,11 +475,12 @@ def entry_angle(soil_params: SoilParams, wheel_params: WheelParams, load, slip, 
 
     Args:
       soil_params, wheel_params: as in :func:`contact_forces`.
-      load: W [N], scalar vertical load.
-      slip: s [-], scalar.
+      load: W [N], vertical load.
+      slip: s [-].
       guess: optional θ₁ [rad] to start the Newton iteration from, e.g. the root of a nearby operating point (a
         warm start: 2 trips instead of 6 from a guess 1e-4 off); not finite (or omitted): Bekker's static sinkage.
         It only changes where the iteration starts, not its root (to rounding) nor the derivatives.
+      load, slip and guess are scalars or arrays broadcast to one shape, one wheel per element; the result has it.
 
     The derivative is the implicit function theorem's, dθ₁ = −(∂r/∂p · dp)/(∂r/∂θ₁) with r = F_z(θ₁) − W, as
     ``jax.lax.custom_root`` with a scalar tangent solve would give it (and did, until jax 0.11, where a
@@ -479,10 +490,11 @@ def entry_angle(soil_params: SoilParams, wheel_params: WheelParams, load, slip, 
     """
     dtype = _common_dtype(soil_params, wheel_params, load, slip)
     soil_params, wheel_params = _cast(soil_params, dtype), _cast(wheel_params, dtype)
-    load, slip = jnp.asarray(load, dtype), jnp.asarray(slip, dtype)
+    load, slip = jnp.broadcast_arrays(jnp.asarray(load, dtype), jnp.asarray(slip, dtype))
     start = _bekker_entry_angle(soil_params, wheel_params, load, slip)
     if guess is not None:
         guess = jnp.asarray(guess, dtype)
+        load, slip, start, guess = jnp.broadcast_arrays(load, slip, start, guess)
         start = jnp.where(jnp.isfinite(guess) & (guess > 0), jnp.minimum(guess, MAX_ENTRY_ANGLE), start)
     return _entry_angle_root(soil_params, wheel_params, load, slip, jax.lax.stop_gradient(start))
 
@@ -518,18 +530,19 @@ def wheel_forces(
     Args:
       soil_params: :class:`SoilParams` (SI), unbatched (``vmap`` for a batch of soils).
       wheel_params: :class:`WheelParams` [m].
-      load: W [N], scalar vertical load.
-      slip: s [-], scalar in [−0.9, 1]: s = 1 − v/(rω) driving, s = rω/v − 1 skidding.
-      slip_angle: β [rad], scalar, for the lateral force (Ishigami et al. 2007, no bulldozing).
+      load: W [N], vertical load.
+      slip: s [-], in [−0.9, 1]: s = 1 − v/(rω) driving, s = rω/v − 1 skidding.
+      slip_angle: β [rad], for the lateral force (Ishigami et al. 2007, no bulldozing).
       entry_guess: optional start of the entry-angle iteration (:func:`entry_angle`'s ``guess``).
+      load, slip, slip_angle and entry_guess are scalars or arrays broadcast to one shape, one wheel per element.
 
     Returns:
-      :class:`WheelForces`; differentiable in every float input through the implicit entry-angle solve.
+      :class:`WheelForces` of that shape; differentiable in every float input through the implicit entry-angle solve.
       Call :func:`validate_operating_point` first on user input.
     """
     dtype = _common_dtype(soil_params, wheel_params, load, slip, slip_angle)
     soil_params, wheel_params = _cast(soil_params, dtype), _cast(wheel_params, dtype)
-    load, slip, slip_angle = (jnp.asarray(x, dtype) for x in (load, slip, slip_angle))
+    load, slip, slip_angle = jnp.broadcast_arrays(*(jnp.asarray(x, dtype) for x in (load, slip, slip_angle)))
     theta1 = entry_angle(soil_params, wheel_params, load, slip, entry_guess)
     forces = contact_forces(soil_params, wheel_params, theta1, slip, slip_angle)
     return WheelForces(

@@ -414,6 +414,43 @@ def test_step_matrix_is_bordered_block_diagonal_and_its_solve_matches_lapack():
                 assert np.max(np.abs(ours - reference)) <= bound
 
 
+def test_linearised_step_is_the_jacobian_of_the_residual_and_the_contact():
+    """``_linearise_step`` differentiates the wheel model along 3 tangents, each moving one of (ω, V_x, V_y) of all
+    three wheels at once (the wheels do not couple), and assembles the rest by the chain rule: its residual, step
+    matrix and contact Jacobian must be those of a plain ``jax.jacfwd`` of the backward-Euler residual and of the
+    step contact (float64, to 1e-12 relative of each matrix's largest entry), with a warm entry-angle start and
+    without, in the four scenarios of the test above."""
+    rng = np.random.default_rng(5)
+
+    @jax.jit
+    def both(params, state, control, dt, offset):
+        _, frozen = rover._steering_and_frozen(params, state, control, dt)
+        fast = rover._fast_vector(state)
+        point = fast + offset
+
+        def residual(z):
+            return z - fast - dt * rover._fast_rhs(params, frozen, z)[0]
+
+        def contact(z):
+            return rover._step_contact(params, frozen, z)
+
+        cold = rover._linearise_step(params, frozen, fast, dt, point)
+        warm = rover._linearise_step(params, frozen, fast, dt, point, cold[4] * (1.0 + 1e-3))
+        reference = (residual(point), jax.jacfwd(residual)(point), contact(point), jax.jacfwd(contact)(point))
+        return cold[:4], warm[:4], reference
+
+    for params, state, control in (climbing_turn(), stalled_climb(), relaxing_turn()):
+        params, state, control = jax.tree.map(lambda x: jnp.asarray(x, F64), (params, state, control))
+        offset = jnp.asarray(rng.normal(scale=1e-3, size=9))
+        cold, warm, reference = both(params, state, control, jnp.asarray(2e-3), offset)
+        assert np.max(np.abs(np.asarray(reference[3].forces))) > 1.0  # the contact does depend on z
+        for ours in (cold, warm):
+            for got, expected in zip(jax.tree.leaves(ours), jax.tree.leaves(reference)):
+                got, expected = np.asarray(got), np.asarray(expected)
+                assert got.shape == expected.shape
+                np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * max(np.max(np.abs(expected)), 1e-30))
+
+
 # --------------------------------------------------------------------------------------------------------------
 # Lateral slip relaxation (RoverParams.lateral_relaxation_length σ > 0; module docstring, Lateral slip at low speed)
 

@@ -227,6 +227,43 @@ def test_vmap_over_a_batch_of_soils_matches_one_at_a_time():
             np.testing.assert_allclose(float(getattr(batched, field)[index]), float(getattr(single, field)), rtol=1e-12)
 
 
+def test_an_array_of_wheels_is_each_wheel_on_its_own():
+    """wheel_forces on (3, 2) arrays of loads, slips, slip angles and entry-angle starts (how the rover calls it: three
+    wheels in two contact geometries) gives each element's scalar result to rounding (float64, 1e-13 relative), and
+    each element's derivatives depend on its own inputs only: the Jacobian with respect to the slips is diagonal,
+    its off-diagonal entries exactly 0, its diagonal the scalar derivatives (1e-12 relative)."""
+    soil = tm.soil("hit_lss1", jnp.float64)
+    loads = jnp.array([[60.0], [80.0], [45.0]])  # broadcast along the geometries, as the rover's are
+    slips = jnp.array([[0.2, -0.2], [0.05, -0.05], [0.6, -0.45]])
+    slip_angles = jnp.array([[0.1], [-0.05], [0.3]])
+    guesses = jnp.array([[0.3, jnp.nan], [0.0, 0.25], [0.5, 0.4]])  # warm, cold (NaN, 0) and mixed starts
+    fields = ("drawbar_pull", "torque", "sinkage", "entry_angle", "lateral_force", "vertical_residual")
+
+    @jax.jit
+    def arrays(slips):
+        forces = tm.wheel_forces(soil, WHEEL, loads, slips, slip_angles, guesses)
+        return jnp.stack([getattr(forces, field) for field in fields[:5]])
+
+    single = jax.jit(lambda w, s, b, g: tm.wheel_forces(soil, WHEEL, w, s, b, g))
+    single_slope = jax.jit(jax.jacfwd(lambda w, s, b, g: jnp.stack(
+        [getattr(tm.wheel_forces(soil, WHEEL, w, s, b, g), field) for field in fields[:5]]), argnums=1))
+    together = tm.wheel_forces(soil, WHEEL, loads, slips, slip_angles, guesses)
+    jacobian = np.asarray(jax.jit(jax.jacfwd(arrays))(slips))  # (5, 3, 2, 3, 2)
+    for i in range(3):
+        for j in range(2):
+            args = (loads[i, 0], slips[i, j], slip_angles[i, 0], guesses[i, j])
+            one = single(*args)
+            for field in fields:
+                assert getattr(together, field).shape == (3, 2)
+                np.testing.assert_allclose(float(getattr(together, field)[i, j]), float(getattr(one, field)),
+                                           rtol=1e-13, atol=1e-13 if field == "vertical_residual" else 0.0)
+            np.testing.assert_allclose(jacobian[:, i, j, i, j], np.asarray(single_slope(*args)), rtol=1e-12)
+            off = jacobian[:, i, j].copy()
+            off[:, i, j] = 0.0
+            assert np.all(off == 0.0), (i, j)
+    assert np.all(np.abs(jacobian[0, np.arange(3)[:, None], np.arange(2), np.arange(3)[:, None], np.arange(2)]) > 1.0)
+
+
 def test_jit_does_not_retrace_on_new_values():
     traces = []
 

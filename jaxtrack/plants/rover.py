@@ -528,10 +528,12 @@ def wheel_contact(
 
     Args:
       params: :class:`RoverParams` (soil, wheel size, regularisation ε and v_s).
-      load: W [N], scalar. wheel_speed: ω [rad/s], scalar.
+      load: W [N]. wheel_speed: ω [rad/s].
       longitudinal_velocity, lateral_velocity: V_x, V_y [m/s], the wheel centre's velocity in the wheel frame.
-      lateral_slip: t = tan β [-] in effect (:func:`lateral_slip_in_effect`), scalar; None: the steady value
+      lateral_slip: t = tan β [-] in effect (:func:`lateral_slip_in_effect`); None: the steady value
         V_y/√(V_x² + ε²) of the paper's model.
+      Scalars for one wheel, or arrays of one shape for as many independent wheels (each field of the result then
+      has that shape).
 
     Returns:
       :class:`WheelContact`; slip and sinkage are the blend of the two geometries' values (slip in the travel
@@ -582,13 +584,16 @@ def _relaxation_terms(params: RoverParams, wheel_speed, longitudinal_velocity, l
 
 def _wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity, lateral_velocity, lateral_slip=None,
                    entry_guess=None):
-    """:func:`wheel_contact` and the entry angles θ₁ (2,) [rad] of its forward and reverse geometries; ``entry_guess``
-    (2,) starts their iterations (:func:`jaxtrack.terramechanics.entry_angle`; None: Bekker's guess)."""
+    """:func:`wheel_contact` and the entry angles θ₁ (..., 2) [rad] of its forward and reverse geometries;
+    ``entry_guess`` (..., 2) starts their iterations (:func:`jaxtrack.terramechanics.entry_angle`; None: Bekker's
+    guess). The wheel inputs are scalars or arrays of one shape (...), one wheel per element: the rover's three
+    wheels and their two geometries are one (3, 2) evaluation of the wheel model, not two ``vmap`` levels (each of
+    which batches the entry-angle iteration once more at trace time; see :func:`_linearise_step`)."""
     floor = params.slip_velocity_floor
     rim_speed = params.wheel_radius * wheel_speed
     denominator = jnp.maximum(jnp.maximum(jnp.abs(rim_speed), jnp.abs(longitudinal_velocity)), floor)
     slip = (rim_speed - longitudinal_velocity) / denominator  # forward-travel slip; reverse travel sees −s
-    slips = _soft_clip_slip(jnp.stack([slip, -slip]))
+    slips = _soft_clip_slip(jnp.stack([slip, -slip], axis=-1))
     # No clip on β (arctan bounds it by π/2): a clipped plateau would hide the lateral stiffness from the step's
     # Jacobian. |β| > 1 rad extrapolates Ishigami's model (it is fitted for moderate slip angles). β is even in V_x,
     # so both geometries see the same β (F_L is unchanged by the turn about the vertical, see the docstring).
@@ -596,20 +601,22 @@ def _wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity
         lateral_slip = steady_lateral_slip(params, longitudinal_velocity, lateral_velocity)
     slip_angle = jnp.arctan(lateral_slip)
     wheel = tm.WheelParams(params.wheel_radius, params.wheel_width)
-    if entry_guess is None:
-        forces = jax.vmap(lambda s: tm.wheel_forces(params.soil, wheel, load, s, slip_angle))(slips)
-    else:
-        forces = jax.vmap(lambda s, g: tm.wheel_forces(params.soil, wheel, load, s, slip_angle, g))(slips, entry_guess)
+    load = jnp.broadcast_to(jnp.asarray(load, slips.dtype), slip.shape)
+    forces = tm.wheel_forces(params.soil, wheel, load[..., None], slips, slip_angle[..., None], entry_guess)
     forward = 0.5 * (1.0 + jnp.tanh(longitudinal_velocity / params.rest_velocity_scale))
-    weights = jnp.stack([forward, 1.0 - forward])
-    mirror = jnp.stack([forward, forward - 1.0])  # the reverse geometry's F_DP and T point the other way
+    weights = jnp.stack([forward, 1.0 - forward], axis=-1)
+    mirror = jnp.stack([forward, forward - 1.0], axis=-1)  # the reverse geometry's F_DP and T point the other way
+
+    def blend(by, geometries):  # Σ over the two geometries
+        return jnp.einsum("...g,...g->...", by, geometries)
+
     contact = WheelContact(
-        drawbar_pull=mirror @ forces.drawbar_pull,
-        lateral_force=weights @ forces.lateral_force,
-        soil_torque=mirror @ forces.torque,
-        slip=weights @ slips,
+        drawbar_pull=blend(mirror, forces.drawbar_pull),
+        lateral_force=blend(weights, forces.lateral_force),
+        soil_torque=blend(mirror, forces.torque),
+        slip=blend(weights, slips),
         slip_angle=slip_angle,
-        sinkage=weights @ forces.sinkage,
+        sinkage=blend(weights, forces.sinkage),
     )
     return contact, forces.entry_angle
 
@@ -686,12 +693,14 @@ def _wheel_headings(frozen: _Frozen):
 
 
 def _contact_vector(params: RoverParams, load, kinematics, previous_slip, interval, entry_guess=None):
-    """One wheel's (F_DP, F_L, T, slip, slip angle, sinkage) (6,) from its (ω, V_x, V_y) (3,), its lateral slip
-    relaxed from ``previous_slip`` over ``interval`` (:func:`lateral_slip_in_effect`), and its entry angles (2,)
-    (:func:`_wheel_contact`)."""
-    lateral_slip = lateral_slip_in_effect(params, *kinematics, previous_slip, interval)
-    contact, entry = _wheel_contact(params, load, *kinematics, lateral_slip, entry_guess)
-    return jnp.stack(list(contact[:3]) + list(contact[3:])), entry
+    """The wheels' (F_DP, F_L, T, slip, slip angle, sinkage) (3, 6) from their loads (3,), their (ω, V_x, V_y) (3, 3)
+    (rows: wheels), their lateral slips relaxed from ``previous_slip`` (3,) over ``interval``
+    (:func:`lateral_slip_in_effect`), and their entry angles (3, 2) (:func:`_wheel_contact`). Row i depends on
+    wheel i's inputs only."""
+    wheel_speed, longitudinal, lateral = kinematics[..., 0], kinematics[..., 1], kinematics[..., 2]
+    lateral_slip = lateral_slip_in_effect(params, wheel_speed, longitudinal, lateral, previous_slip, interval)
+    contact, entry = _wheel_contact(params, load, wheel_speed, longitudinal, lateral, lateral_slip, entry_guess)
+    return jnp.stack(list(contact[:3]) + list(contact[3:]), axis=-1), entry
 
 
 def _fast_rates(params: RoverParams, frozen: _Frozen, fast, wheel_forces):
@@ -723,7 +732,7 @@ def _fast_rates(params: RoverParams, frozen: _Frozen, fast, wheel_forces):
 
 def _fast_rhs(params: RoverParams, frozen: _Frozen, fast):
     """d/dt of the fast states z (9,) and the wheel forces (9,) = (F_DP (3), F_L (3), T (3)) plus contacts."""
-    contact, _ = jax.vmap(_contact_vector, in_axes=(None, 0, 0, 0, None))(
+    contact, _ = _contact_vector(
         params, frozen.loads, _wheel_kinematics(params, frozen, fast), frozen.lateral_slip, frozen.relaxation_interval
     )
     rate, torque = _fast_rates(params, frozen, fast, contact[:, :3])
@@ -760,9 +769,7 @@ def state_derivative(params: RoverParams, state: RoverState, control: RoverContr
     fast = _fast_vector(state)
     rate, _ = _fast_rhs(params, frozen, fast)
     kinematics = _wheel_kinematics(params, frozen, fast)
-    slip_rate = jax.vmap(lateral_slip_rate, in_axes=(None, 0, 0, 0, 0))(
-        params, kinematics[:, 0], kinematics[:, 1], kinematics[:, 2], state.lateral_slip
-    )
+    slip_rate = lateral_slip_rate(params, kinematics[:, 0], kinematics[:, 1], kinematics[:, 2], state.lateral_slip)
     u, v = state.body_velocity[0], state.body_velocity[1]
     pose_rate = jnp.stack(
         [u * jnp.cos(heading) - v * jnp.sin(heading), u * jnp.sin(heading) + v * jnp.cos(heading), state.body_velocity[2]]
@@ -980,15 +987,26 @@ def _linearise_step(params: RoverParams, frozen: _Frozen, fast, dt, point, entry
     Jacobian (9 columns each), and the wheels' entry angles (3, 2) [rad] (forward and reverse geometry), which the
     next linearisation may pass back as ``entry_guess`` (3, 2) to start its entry-angle iterations there (None:
     Bekker's guess). Each wheel's contact depends on z only through that wheel's (ω, V_x, V_y), affine in z, so the
-    wheel model is differentiated (forward mode) along 3 tangents per wheel and the chain rule assembles the rest:
-    a third of the wheel-model tangents of a plain ``jacfwd`` of the residual, the same Jacobian."""
+    wheel model is differentiated (forward mode) along 3 tangents and the chain rule assembles the rest: tangent k
+    moves the k-th of (ω, V_x, V_y) of all three wheels at once, and since row i of the contact depends on wheel i's
+    inputs only (:func:`_contact_vector`), its derivative along tangent k is ∂(row i)/∂(wheel i's k-th input). That
+    is 3 tangents per wheel instead of a plain ``jacfwd``'s 9, the same Jacobian, and no ``vmap`` over the wheels:
+    until 2026-12-23 each wheel's Jacobian was a ``jacfwd`` under a ``vmap`` over the wheels (and
+    the two geometries under another), which made JAX batch the entry-angle iteration two levels more at trace time.
+    Measured against that (AMD EPYC VM, alternating runs, the same programs to rounding: float64 states of
+    ``pdw_task1`` within 1e-13 relative over 400 steps): ``pdw_task1``'s closed-loop step traces in 1.9–2.8 s instead
+    of 3.5–5.0 s (under a batch ``vmap`` 2.8–3.4 s instead of 4.5–5.3 s); the float64 tuning gradient of ``tests/test_tune_rover.py`` traces in 21.5–22.2 s instead of
+    25.4–27.4 s and lowers in 1.4–1.5 s instead of 2.0 s (its XLA compile, 33–39 s, unchanged); the bench's rover
+    forward compiles in 15.1–17.8 s instead of 18.3–20.5 s at batch 1024 and 4096 (run time within the VM's noise);
+    ``tests/test_rover.py`` with ``tests/test_pdw_tasks.py`` on one core took 366 and 314 s instead of 405 and
+    360 s."""
 
     def kinematics_of(z):
         return _wheel_kinematics(params, frozen, z)
 
-    def wheel_of(load, kinematics, previous_slip, guess):
-        contact, entry = _contact_vector(params, load, kinematics, previous_slip, frozen.relaxation_interval, guess)
-        return contact, (contact, entry)
+    def wheels_of(kinematics):
+        return _contact_vector(params, frozen.loads, kinematics, frozen.lateral_slip, frozen.relaxation_interval,
+                               entry_guess)
 
     def rates_of(z, wheel_forces):
         rates = _fast_rates(params, frozen, z, wheel_forces)
@@ -996,10 +1014,14 @@ def _linearise_step(params: RoverParams, frozen: _Frozen, fast, dt, point, entry
 
     kinematics = kinematics_of(point)
     kinematics_z = jax.jacfwd(kinematics_of)(point)  # (3, 3, 9)
-    wheel_jacobian = jax.jacfwd(wheel_of, argnums=1, has_aux=True)
-    guess_axis = None if entry_guess is None else 0
-    wheel_k, (wheel, entry) = jax.vmap(wheel_jacobian, in_axes=(0, 0, 0, guess_axis))(
-        frozen.loads, kinematics, frozen.lateral_slip, entry_guess
+
+    def along(direction):  # the contact (3, 6), its tangent along (ω, V_x, V_y) = direction for every wheel, entry
+        tangent = jnp.broadcast_to(direction, kinematics.shape)
+        contact, contact_dot, entry = jax.jvp(wheels_of, (kinematics,), (tangent,), has_aux=True)
+        return (contact, entry), contact_dot
+
+    (wheel, entry), wheel_k = jax.vmap(along, out_axes=((None, None), -1))(
+        jnp.eye(3, dtype=point.dtype)
     )  # (3, 6, 3)
     wheel_z = jnp.einsum("wok,wkz->woz", wheel_k, kinematics_z)  # (3, 6, 9)
     ((rate_z, rate_f), (torque_z, torque_f)), (rate, torque) = jax.jacfwd(
@@ -1067,9 +1089,8 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
         [velocity[0] * cos_h - velocity[1] * sin_h, velocity[0] * sin_h + velocity[1] * cos_h, velocity[2]]
     )
     kinematics = _wheel_kinematics(params, frozen, new_fast)
-    lateral_slip = jax.vmap(lateral_slip_in_effect, in_axes=(None, 0, 0, 0, 0, None))(
-        params, kinematics[:, 0], kinematics[:, 1], kinematics[:, 2], frozen.lateral_slip, dt
-    )
+    lateral_slip = lateral_slip_in_effect(params, kinematics[:, 0], kinematics[:, 1], kinematics[:, 2],
+                                          frozen.lateral_slip, dt)
     new_state = RoverState(
         pose, velocity, wheel_speed, state.wheel_angle + dt * wheel_speed, steer, integral, lateral_slip,
         jax.lax.stop_gradient(entry),
