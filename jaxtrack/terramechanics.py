@@ -73,6 +73,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jax.custom_derivatives import SymbolicZero
+
 from jaxtrack import fastmath
 from jaxtrack.errors import ParameterError, check_ranges
 
@@ -491,12 +493,19 @@ def entry_angle(soil_params: SoilParams, wheel_params: WheelParams, load, slip, 
     dtype = _common_dtype(soil_params, wheel_params, load, slip)
     soil_params, wheel_params = _cast(soil_params, dtype), _cast(wheel_params, dtype)
     load, slip = jnp.broadcast_arrays(jnp.asarray(load, dtype), jnp.asarray(slip, dtype))
+    start = _entry_start(soil_params, wheel_params, load, slip, guess)
+    return _entry_angle_root(soil_params, wheel_params, load, slip, start)
+
+
+def _entry_start(soil_params, wheel_params, load, slip, guess):
+    """Where the entry-angle iteration starts: ``guess`` where finite and > 0 (at most π/2), else Bekker's static
+    sinkage; of the broadcast shape of load, slip and guess; no derivatives (the root does not depend on it)."""
     start = _bekker_entry_angle(soil_params, wheel_params, load, slip)
     if guess is not None:
-        guess = jnp.asarray(guess, dtype)
-        load, slip, start, guess = jnp.broadcast_arrays(load, slip, start, guess)
+        guess = jnp.asarray(guess, start.dtype)
+        start, guess = jnp.broadcast_arrays(start, guess)
         start = jnp.where(jnp.isfinite(guess) & (guess > 0), jnp.minimum(guess, MAX_ENTRY_ANGLE), start)
-    return _entry_angle_root(soil_params, wheel_params, load, slip, jax.lax.stop_gradient(start))
+    return jax.lax.stop_gradient(start)
 
 
 def _vertical_residual(theta1, soil_params, wheel_params, load, slip):
@@ -522,6 +531,61 @@ def _entry_angle_root_jvp(primals, tangents):
     return theta1, -residual_dot / slope
 
 
+@jax.custom_jvp
+def _balanced_contact(soil_params, wheel_params, load, slip, slip_angle, start):
+    """θ₁ at the vertical balance F_z(θ₁) = W (from ``start``) and the :class:`ContactForces` there.
+
+    Its JVP (``_balanced_contact_jvp``) is the implicit function theorem's, as :func:`entry_angle` composed with
+    :func:`contact_forces` would give it, but assembled from the partial derivatives of the four stress integrals
+    along θ₁, s and β (three forward-mode passes over the quadrature nodes, which do not depend on the incoming
+    tangents):
+
+        dθ₁ = −(∂F_z/∂s ds + ∂F_z/∂β dβ + ∂F_z/∂p dp − dW) / (∂F_z/∂θ₁),
+        dF  = ∂F/∂θ₁ dθ₁ + ∂F/∂s ds + ∂F/∂β dβ + ∂F/∂p dp        (F = F_z, F_DP, T, F_y; p: soil and wheel)
+
+    Why: under k incoming tangents (the rover's step differentiates each wheel along 3) the composition pushes every
+    tangent through the node integrals twice (once in the entry angle's rule, once in the forces), 2k node passes;
+    here 3, and a jvp over the soil and wheel parameters only where those carry a tangent (symbolic zeros
+    otherwise). Same derivatives to rounding (``tests/test_wheel_soil.py``)."""
+    theta1 = _entry_angle_root(soil_params, wheel_params, load, slip, start)
+    return theta1, contact_forces(soil_params, wheel_params, theta1, slip, slip_angle)
+
+
+def _balanced_contact_jvp(primals, tangents):
+    soil_params, wheel_params, load, slip, slip_angle, start = primals
+    d_soil, d_wheel, d_load, d_slip, d_angle, _ = tangents
+    theta1 = _entry_angle_root(soil_params, wheel_params, load, slip, start)
+    one = jnp.ones_like(theta1)
+
+    def integrals(theta, s, beta):
+        return jnp.stack(contact_forces(soil_params, wheel_params, theta, s, beta))  # (4,) + S
+
+    def along(direction):
+        return jax.jvp(integrals, (theta1, slip, slip_angle), tuple(direction[k] * one for k in range(3)))
+
+    forces, partials = jax.vmap(along, out_axes=(None, 0))(jnp.eye(3, dtype=theta1.dtype))  # (4,)+S, (3, 4)+S
+
+    def instantiate(tangent, primal):
+        return jnp.zeros_like(primal) if isinstance(tangent, SymbolicZero) else tangent
+
+    at_fixed_angle = (partials[1] * instantiate(d_slip, slip) + partials[2] * instantiate(d_angle, slip_angle))
+    parameter_tangents = jax.tree.leaves((d_soil, d_wheel), is_leaf=lambda t: isinstance(t, SymbolicZero))
+    if not all(isinstance(t, SymbolicZero) for t in parameter_tangents):
+        d_soil = jax.tree.map(instantiate, d_soil, soil_params, is_leaf=lambda t: isinstance(t, SymbolicZero))
+        d_wheel = jax.tree.map(instantiate, d_wheel, wheel_params, is_leaf=lambda t: isinstance(t, SymbolicZero))
+        _, by_parameters = jax.jvp(
+            lambda sp, wp: jnp.stack(contact_forces(sp, wp, theta1, slip, slip_angle)),
+            (soil_params, wheel_params), (d_soil, d_wheel),
+        )
+        at_fixed_angle = at_fixed_angle + by_parameters
+    d_theta = -(at_fixed_angle[0] - instantiate(d_load, load)) / partials[0][0]
+    d_forces = at_fixed_angle + partials[0] * d_theta
+    return (theta1, ContactForces(*forces)), (d_theta, ContactForces(*d_forces))
+
+
+_balanced_contact.defjvp(_balanced_contact_jvp, symbolic_zeros=True)
+
+
 def wheel_forces(
     soil_params: SoilParams, wheel_params: WheelParams, load, slip, slip_angle=0.0, entry_guess=None
 ) -> WheelForces:
@@ -543,8 +607,8 @@ def wheel_forces(
     dtype = _common_dtype(soil_params, wheel_params, load, slip, slip_angle)
     soil_params, wheel_params = _cast(soil_params, dtype), _cast(wheel_params, dtype)
     load, slip, slip_angle = jnp.broadcast_arrays(*(jnp.asarray(x, dtype) for x in (load, slip, slip_angle)))
-    theta1 = entry_angle(soil_params, wheel_params, load, slip, entry_guess)
-    forces = contact_forces(soil_params, wheel_params, theta1, slip, slip_angle)
+    start = _entry_start(soil_params, wheel_params, load, slip, entry_guess)
+    theta1, forces = _balanced_contact(soil_params, wheel_params, load, slip, slip_angle, start)
     return WheelForces(
         drawbar_pull=forces.drawbar_pull,
         torque=forces.torque,

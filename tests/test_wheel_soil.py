@@ -264,6 +264,41 @@ def test_an_array_of_wheels_is_each_wheel_on_its_own():
     assert np.all(np.abs(jacobian[0, np.arange(3)[:, None], np.arange(2), np.arange(3)[:, None], np.arange(2)]) > 1.0)
 
 
+def test_wheel_forces_derivatives_are_those_of_the_entry_angle_and_the_stress_integrals_composed():
+    """wheel_forces assembles its JVP from the stress integrals' partials along θ₁, s and β (the implicit function
+    theorem written out, terramechanics._balanced_contact); it must equal the derivative of entry_angle (its own
+    implicit rule) composed with contact_forces, for every input: load, slip, slip angle and soil and wheel
+    parameters, forward and reverse mode (float64, 1e-11 relative of each output's largest derivative)."""
+    soil = tm.soil("lete_sand", jnp.float64)._replace(n1=jnp.float64(0.3), rear_ratio=jnp.float64(0.8))
+    loads = jnp.array([[60.0], [80.0], [45.0]])
+    slips = jnp.array([[0.2, -0.2], [0.05, -0.05], [0.6, -0.45]])
+    angles = jnp.array([[0.1], [-0.05], [0.3]])
+
+    def outputs(function, soil, wheel, loads, slips, angles):
+        return jnp.stack(function(soil, wheel, loads, slips, angles))
+
+    def ours(soil, wheel, loads, slips, angles):
+        forces = tm.wheel_forces(soil, wheel, loads, slips, angles)
+        return forces.drawbar_pull, forces.torque, forces.lateral_force, forces.entry_angle
+
+    def composed(soil, wheel, loads, slips, angles):
+        theta1 = tm.entry_angle(soil, wheel, loads, slips)
+        forces = tm.contact_forces(soil, wheel, theta1, slips, angles)
+        return forces.drawbar_pull, forces.torque, forces.lateral_force, theta1
+
+    args = (soil, WHEEL, loads, slips, angles)
+    for transform in (jax.jacfwd, jax.jacrev):
+        got = jax.jit(transform(lambda *a: outputs(ours, *a), argnums=(0, 1, 2, 3, 4)))(*args)
+        expected = jax.jit(transform(lambda *a: outputs(composed, *a), argnums=(0, 1, 2, 3, 4)))(*args)
+        got, expected = jax.tree.leaves(got), jax.tree.leaves(expected)
+        assert len(got) == len(expected) == len(jax.tree.leaves(args))
+        for g, e in zip(got, expected):
+            g, e = np.asarray(g), np.asarray(e)
+            scale = np.max(np.abs(e).reshape(4, -1), axis=1).reshape((4,) + (1,) * (e.ndim - 1))
+            assert np.all(np.abs(g - e) <= 1e-11 * np.maximum(scale, 1e-300)), transform.__name__
+        assert any(np.max(np.abs(np.asarray(e))) > 1.0 for e in expected)
+
+
 def test_jit_does_not_retrace_on_new_values():
     traces = []
 
