@@ -38,7 +38,8 @@ The entry angle θ₁ solves W = F_z(θ₁) (F_z increases with θ₁ at fixed s
 iteration on [0, π/2] with at most ``SOLVER_ITERATIONS`` trips (a ``lax.while_loop`` in which each element stops
 after a Newton step of a few ulps or at the iteration's fixed point; see ``_safeguarded_newton``), started from
 Bekker's closed-form static sinkage or from a given guess (a warm start, :func:`entry_angle`); a ``jax.custom_jvp``
-gives its derivatives by the implicit function theorem, dθ₁/dp = −(∂F_z/∂p)/(∂F_z/∂θ₁), not through the iterations.
+gives its derivatives by the implicit function theorem, dθ₁/dp = −(∂F_z/∂p)/(∂F_z/∂θ₁), not through the iterations
+(:func:`wheel_forces` has one such rule for the angle and the forces together, from the integrals' partials).
 When even θ₁ = π/2 (sinkage = r) cannot carry the load the solver returns π/2 and ``WheelForces.vertical_residual``
 is negative; :func:`validate_operating_point` rejects such inputs.
 
