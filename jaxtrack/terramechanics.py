@@ -73,7 +73,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from jax.custom_derivatives import SymbolicZero
 
 from jaxtrack import fastmath
@@ -558,26 +557,27 @@ def _balanced_contact_jvp(primals, tangents):
     theta1 = _entry_angle_root(soil_params, wheel_params, load, slip, start)
     one = jnp.ones_like(theta1)
 
-    def integrals(theta, s, beta):
-        return jnp.stack(contact_forces(soil_params, wheel_params, theta, s, beta))  # (4,) + S
+    def integrals(soil, wheel, theta, s, beta):
+        return jnp.stack(contact_forces(soil, wheel, theta, s, beta))  # (4,) + S
 
     def along(direction):
-        return jax.jvp(integrals, (theta1, slip, slip_angle), tuple(direction[k] * one for k in range(3)))
+        return jax.jvp(functools.partial(integrals, soil_params, wheel_params), (theta1, slip, slip_angle),
+                       tuple(direction[k] * one for k in range(3)))
 
     forces, partials = jax.vmap(along, out_axes=(None, 0))(jnp.eye(3, dtype=theta1.dtype))  # (4,)+S, (3, 4)+S
 
-    def instantiate(tangent, primal):
-        return jnp.zeros_like(primal) if isinstance(tangent, SymbolicZero) else tangent
+    def is_zero(tangent):
+        return isinstance(tangent, SymbolicZero)
 
-    at_fixed_angle = (partials[1] * instantiate(d_slip, slip) + partials[2] * instantiate(d_angle, slip_angle))
-    parameter_tangents = jax.tree.leaves((d_soil, d_wheel), is_leaf=lambda t: isinstance(t, SymbolicZero))
-    if not all(isinstance(t, SymbolicZero) for t in parameter_tangents):
-        d_soil = jax.tree.map(instantiate, d_soil, soil_params, is_leaf=lambda t: isinstance(t, SymbolicZero))
-        d_wheel = jax.tree.map(instantiate, d_wheel, wheel_params, is_leaf=lambda t: isinstance(t, SymbolicZero))
-        _, by_parameters = jax.jvp(
-            lambda sp, wp: jnp.stack(contact_forces(sp, wp, theta1, slip, slip_angle)),
-            (soil_params, wheel_params), (d_soil, d_wheel),
-        )
+    def instantiate(tangent, primal):
+        return jnp.zeros_like(primal) if is_zero(tangent) else tangent
+
+    at_fixed_angle = partials[1] * instantiate(d_slip, slip) + partials[2] * instantiate(d_angle, slip_angle)
+    if not all(map(is_zero, jax.tree.leaves((d_soil, d_wheel), is_leaf=is_zero))):
+        parameters = (soil_params, wheel_params)
+        d_parameters = jax.tree.map(instantiate, (d_soil, d_wheel), parameters, is_leaf=is_zero)
+        _, by_parameters = jax.jvp(lambda soil, wheel: integrals(soil, wheel, theta1, slip, slip_angle), parameters,
+                                   d_parameters)
         at_fixed_angle = at_fixed_angle + by_parameters
     d_theta = -(at_fixed_angle[0] - instantiate(d_load, load)) / partials[0][0]
     d_forces = at_fixed_angle + partials[0] * d_theta

@@ -601,8 +601,7 @@ def _wheel_contact(params: RoverParams, load, wheel_speed, longitudinal_velocity
         lateral_slip = steady_lateral_slip(params, longitudinal_velocity, lateral_velocity)
     slip_angle = jnp.arctan(lateral_slip)
     wheel = tm.WheelParams(params.wheel_radius, params.wheel_width)
-    load = jnp.broadcast_to(jnp.asarray(load, slips.dtype), slip.shape)
-    forces = tm.wheel_forces(params.soil, wheel, load[..., None], slips, slip_angle[..., None], entry_guess)
+    forces = tm.wheel_forces(params.soil, wheel, jnp.expand_dims(load, -1), slips, slip_angle[..., None], entry_guess)
     forward = 0.5 * (1.0 + jnp.tanh(longitudinal_velocity / params.rest_velocity_scale))
     weights = jnp.stack([forward, 1.0 - forward], axis=-1)
     mirror = jnp.stack([forward, forward - 1.0], axis=-1)  # the reverse geometry's F_DP and T point the other way
