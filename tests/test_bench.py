@@ -173,7 +173,8 @@ def test_cli_bad_option_is_one_line_exit_2(capsys):
 def test_run_writes_json(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(bench, "MIN_TIMED_S", 0.0)
     path = tmp_path / "bench.json"
-    assert bench.run(_args(batches="1,2", steps=3, json=path, loop="crawler")) == 0
+    # --grad-max-batch 1: the gradient at batch 1 only (its sharded compile at batch 2 would double the test's time)
+    assert bench.run(_args(batches="1,2", steps=3, json=path, loop="crawler", grad_max_batch=1)) == 0
     table = capsys.readouterr().out
     assert "numpy" in table and "grad" in table and "steps/s" in table
     report = json.loads(path.read_text())
@@ -183,7 +184,7 @@ def test_run_writes_json(tmp_path, capsys, monkeypatch):
     rows = report["results"]
     assert [(r["impl"], r["mode"], r["batch"]) for r in rows] == [
         ("jax", "forward", 1), ("jax", "grad", 1), ("numpy", "forward", 1),
-        ("jax", "forward", 2), ("jax", "grad", 2), ("numpy", "forward", 2),
+        ("jax", "forward", 2), ("numpy", "forward", 2),
     ]
     for row in rows:
         assert row["steps_per_s"] > 0 and row["peak_mem_mb"] >= 0 and row["steps"] == 3 and row["cpu_s"] >= 0
@@ -192,7 +193,7 @@ def test_run_writes_json(tmp_path, capsys, monkeypatch):
     assert rows[1]["grad_over_forward"] > 0 and all(np.isfinite(rows[1]["grad"]))
     assert rows[0]["compile_s"] > 0
     # The JAX and NumPy loops drove the same distance (noise changes it by far less than 1 %).
-    np.testing.assert_allclose(rows[3]["mean_final_x"], rows[5]["mean_final_x"], rtol=1e-2)
+    np.testing.assert_allclose(rows[3]["mean_final_x"], rows[4]["mean_final_x"], rtol=1e-2)
 
 
 def test_running_out_of_memory_ends_a_modes_batches_and_the_json_is_written_as_it_goes(tmp_path, capsys,
@@ -263,7 +264,9 @@ def test_cpu_vector_width_reaches_the_compiler_and_the_report(tmp_path, capsys, 
     monkeypatch.setattr(jax.stages.Lowered, "compile", spy)
     monkeypatch.setattr(bench, "MIN_TIMED_S", 0.0)
     path = tmp_path / "bench.json"
-    assert bench.run(_args(batches="2", steps=2, json=path, loop="crawler", no_numpy=True, cpu_vector_width=512)) == 0
+    # the forward pass only: the gradient's compile takes the same options through the same _compiled_row
+    assert bench.run(_args(batches="2", steps=2, json=path, loop="crawler", no_numpy=True, no_grad=True,
+                           cpu_vector_width=512)) == 0
     assert "XLA:CPU vector width 512 bits" in capsys.readouterr().out
     assert json.loads(path.read_text())["config"]["cpu_vector_width"] == 512
     assert seen and all(options == {"xla_cpu_prefer_vector_width": 512} for options in seen)
