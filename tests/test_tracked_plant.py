@@ -511,13 +511,22 @@ def test_validate_state_names_the_bad_field(field, value):
 
 
 def _batched_crawler_newton():
-    """A fresh jit of the batched crawler Newton solve (re-traced, so it reads the module's tolerance)."""
+    """The jitted batched crawler Newton solve ``(params, states (B,), torques (B, 2), dt) -> speeds (B, 2)`` for the
+    module's stop constants as they are now (they are read when the solve is traced: one jit per setting, shared by
+    the tests that use it; ``dt`` is traced, so a step length or a surface does not compile the solve again)."""
+    return _crawler_newton_for(tracked.NEWTON_TOLERANCE_ULPS, tracked.NEWTON_BAND_ULPS, tracked.NEWTON_UNROLL,
+                               tracked.CRAWLER_SOLVER_ITERATIONS)
+
+
+@functools.cache
+def _crawler_newton_for(tolerance_ulps, band_ulps, unroll, iterations):
+    del tolerance_ulps, band_ulps, unroll, iterations  # the cache key: the module's values when traced
 
     def one(params, state, torque, dt):
         ground = tracked.crawler_ground_speed(params, state.body_velocity)
         return tracked._crawler_newton(params, state.crawler_speed, ground, torque, dt)
 
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, None)), static_argnums=3)
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, None)))
 
 
 def _as(dtype, tree):
