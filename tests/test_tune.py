@@ -228,8 +228,13 @@ def test_dropping_nonfinite_rollouts_keeps_the_finite_ones_and_counts_the_rest(s
 
     poisoned = dataclasses.replace(setup.problem, nonfinite="drop_rollouts",
                                    kind=dataclasses.replace(setup.problem.kind, rollout_terms=poisoned_terms))
-    (value_p, aux_p), gradient_p = drop(poisoned, *args)
-    losses, _, rows = jax.jit(tuning.per_rollout_gradients, static_argnums=0)(poisoned, *args)
+    # The dropping objective and the per-rollout rows it is checked against, in one program: XLA computes the rows
+    # once for both outputs (its CSE merges the two identical batched rollouts; 28 while loops, as either function
+    # alone has), one compile instead of two (measured: 35 s against 48 s of trace and compile).
+    def dropped_and_rows(problem, *a):
+        return tuning.objective_dropping_nonfinite(problem, *a), tuning.per_rollout_gradients(problem, *a)
+
+    ((value_p, aux_p), gradient_p), (losses, _, rows) = jax.jit(dropped_and_rows, static_argnums=0)(poisoned, *args)
     bad = ~np.all(np.isfinite(np.asarray(rows["controller.force_i"]).reshape(poisoned.batch, -1)), axis=1)
     assert 0 < bad.sum() < poisoned.batch, "the draw should poison some rollouts, not all"
     assert int(aux_p["dropped"]) == int(bad.sum())
