@@ -511,9 +511,7 @@ def measure_jax(loop, params, plant_state, batch: int, steps: int, dtype, mode: 
     row, out = _compiled_row(fn, args, batch, steps, devices, options)
     row = {"impl": "jax", "mode": mode, **row}
     if mode == "grad":
-        value, grad = out
-        row["loss"] = float(value)
-        row["grad"] = [float(g) for g in jax.device_get(grad)]
+        _finish_grad_row(row, out)
     else:
         row["mean_final_x"] = float(jnp.mean(out.plant.pose[:, 0]))
     return row
@@ -715,6 +713,7 @@ def measure_function(fn, args, batch: int, steps: int, devices: int, mode: str, 
 
 
 def _finish_grad_row(row, out):
+    """Add a gradient row's loss, its first 8 gradient entries and ``grad_finite`` (every entry finite)."""
     import jax
     import jax.numpy as jnp
 
@@ -1233,6 +1232,24 @@ def run_bench(settings: Settings, log=_log, progress=None) -> dict:
     }
 
 
+def nonfinite_gradient_notes(report: dict) -> list[str]:
+    """One line for each timed gradient in ``report`` that came out non-finite (a row's or the 20 s rollout's
+    ``grad_finite`` false), so that the printed table does not hide it. The timing still stands: it is the cost of
+    computing that gradient. The 20 s circle gradient on loose sand can overflow for a rollout whose crawler spins
+    at high slip (README, Performance); ``jaxtrack tune``'s ``gradients.nonfinite = "drop_rollouts"`` leaves such
+    rollouts out."""
+    notes = [
+        f"note: {row['loop']} gradient at batch {row['batch']} is not finite (timed all the same)"
+        for row in report["results"]
+        if row.get("mode") == "grad" and row.get("grad_finite") is False
+    ]
+    long = report.get("long_rollout")
+    if long and long.get("grad_finite") is False:
+        notes.append(f"note: the {LONG_ROLLOUT_S:g} s circle gradient at batch {long['batch']} is not finite "
+                     "(timed all the same)")
+    return notes
+
+
 def run(args: argparse.Namespace) -> int:
     """``jaxtrack bench``: measure, print the table, write JSON with ``--json``; returns the exit code."""
     settings = settings_from_args(args)
@@ -1268,6 +1285,8 @@ def run(args: argparse.Namespace) -> int:
     if long:
         print(f"circle, {long['steps']}-step ({LONG_ROLLOUT_S:g} s) rollout at batch {long['batch']}: grad/fwd "
               f"{long['grad_over_forward']:.2f} (target <= {GRAD_RATIO_TARGET:g})")
+    for line in nonfinite_gradient_notes(report):
+        print(line)
     work = report.get("circle_work") or {}
     if work:
         required = work["required"]

@@ -190,10 +190,25 @@ def test_run_writes_json(tmp_path, capsys, monkeypatch):
         assert row["steps_per_s"] > 0 and row["peak_mem_mb"] >= 0 and row["steps"] == 3 and row["cpu_s"] >= 0
     forward2 = rows[3]
     assert forward2["sharded"] == (jax.local_device_count() > 1) and forward2["speedup_vs_numpy"] > 0
-    assert rows[1]["grad_over_forward"] > 0 and all(np.isfinite(rows[1]["grad"]))
+    assert rows[1]["grad_over_forward"] > 0 and all(np.isfinite(rows[1]["grad"])) and rows[1]["grad_finite"] is True
+    assert "not finite" not in table
     assert rows[0]["compile_s"] > 0
     # The JAX and NumPy loops drove the same distance (noise changes it by far less than 1 %).
     np.testing.assert_allclose(rows[3]["mean_final_x"], rows[4]["mean_final_x"], rtol=1e-2)
+
+
+def test_a_nonfinite_gradient_is_named_in_the_printed_report():
+    """The table shows rates only: a gradient row or the 20 s rollout whose gradient came out NaN or Inf gets a line
+    of its own (the JSON has ``grad_finite``), finite ones and rows without the flag get none."""
+    rows = [{"loop": "circle", "mode": "grad", "batch": 64, "grad_finite": False},
+            {"loop": "circle", "mode": "grad", "batch": 1024, "grad_finite": True},
+            {"loop": "crawler", "mode": "grad", "batch": 1},  # the crawler rows carry no flag
+            {"loop": "circle", "mode": "forward", "batch": 64}]
+    notes = bench.nonfinite_gradient_notes({"results": rows, "long_rollout": {"batch": 64, "grad_finite": False}})
+    assert notes == ["note: circle gradient at batch 64 is not finite (timed all the same)",
+                     "note: the 20 s circle gradient at batch 64 is not finite (timed all the same)"]
+    assert bench.nonfinite_gradient_notes({"results": rows[1:], "long_rollout": {"grad_finite": True}}) == []
+    assert bench.nonfinite_gradient_notes({"results": [], "long_rollout": None}) == []
 
 
 def test_running_out_of_memory_ends_a_modes_batches_and_the_json_is_written_as_it_goes(tmp_path, capsys,
