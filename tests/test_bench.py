@@ -199,10 +199,10 @@ def test_run_writes_json(tmp_path, capsys, monkeypatch):
 
 def test_a_nonfinite_gradient_is_named_in_the_printed_report():
     """The table shows rates only: a gradient row or the 20 s rollout whose gradient came out NaN or Inf gets a line
-    of its own (the JSON has ``grad_finite``), finite ones and rows without the flag get none."""
+    of its own (the JSON has ``grad_finite``); finite ones and rows without the flag get none."""
     rows = [{"loop": "circle", "mode": "grad", "batch": 64, "grad_finite": False},
             {"loop": "circle", "mode": "grad", "batch": 1024, "grad_finite": True},
-            {"loop": "crawler", "mode": "grad", "batch": 1},  # the crawler rows carry no flag
+            {"loop": "crawler", "mode": "grad", "batch": 1},  # a row without the flag: no note
             {"loop": "circle", "mode": "forward", "batch": 64}]
     notes = bench.nonfinite_gradient_notes({"results": rows, "long_rollout": {"batch": 64, "grad_finite": False}})
     assert notes == ["note: circle gradient at batch 64 is not finite (timed all the same)",
