@@ -643,6 +643,65 @@ def circle_loss_function(built, num_steps: int, sharded: bool = False):
     return loss
 
 
+def kept_value_and_grad(rollout_losses):
+    """``f(gains, *args) -> ((J, dropped), dJ/dgains)`` of J = the mean of ``rollout_losses(rows, *args)`` (B,) over
+    the rollouts whose loss and gradient row are finite, as ``jaxtrack tune`` computes it with
+    ``gradients.nonfinite = "drop_rollouts"`` (:func:`jaxtrack.tuning.objective_dropping_nonfinite`): each rollout
+    gets its own copy of ``gains`` (``rows``, (B,) + gains' shape, B = the first ``args`` entry's length), one reverse
+    pass gives every rollout's gradient row, and J and its gradient are the means over the kept rows; ``dropped``
+    counts the others. With every rollout finite it is the mean loss and its gradient, to the rounding of the sums;
+    with none kept both are NaN (0/0)."""
+    import jax
+    import jax.numpy as jnp
+
+    def value_and_grad(gains, *args):
+        batch = jnp.shape(args[0])[0]
+
+        def total(rows):
+            losses = rollout_losses(rows, *args)
+            return jnp.sum(losses), losses
+
+        (_, losses), rows = jax.value_and_grad(total, has_aux=True)(jnp.broadcast_to(gains, (batch,) + gains.shape))
+        flat = jnp.reshape(rows, (batch, -1))
+        kept = jnp.isfinite(losses) & jnp.all(jnp.isfinite(flat), axis=1)
+        count = jnp.sum(kept)
+        value = jnp.sum(jnp.where(kept, losses, 0.0)) / count
+        grad = jnp.reshape(jnp.sum(jnp.where(kept[:, None], flat, 0.0), axis=0) / count, gains.shape)
+        return (value, batch - count), grad
+
+    return value_and_grad
+
+
+def circle_rollout_losses_function(built, num_steps: int, sharded: bool = False):
+    """``losses(rows (B, 4), friction (B,), keys) -> (B,)``: each rollout's term of :func:`circle_loss_function`
+    (its mean positioning error [m], the same gradient treatment) with its own gains (K_pp,x, K_pp,y, K_fp, K_fi),
+    batched like the friction; for :func:`kept_value_and_grad`, which the 20 s rollout's gradient is timed with:
+    over 20 s on loose sand a few rollouts overflow (README, Performance), and the kept mean is what a tuner uses."""
+    import jax.numpy as jnp
+
+    from jaxtrack import tuning
+    from jaxtrack.surrogates import Gradients, Treatments
+
+    gain_axes = type(built.params.controller)(*([None] * len(built.params.controller)))._replace(
+        position_p=0, force_p=0, force_i=0)
+    axes = circle_params_axes(built)._replace(controller=gain_axes)
+    batch_rollout = batch_rollout_function(sharded)
+    loop = tuning.POSITION.with_gradient_treatment(built.loop, "straight_through",
+                                                   Treatments(Gradients("surrogate", 0.05)))
+
+    def losses(rows, friction, keys):
+        controller = built.params.controller
+        position_p = jnp.broadcast_to(controller.position_p, (rows.shape[0],) + jnp.shape(controller.position_p))
+        controller = controller._replace(position_p=position_p.at[:, 0].set(rows[:, 0]).at[:, 1].set(rows[:, 1]),
+                                         force_p=rows[:, 2], force_i=rows[:, 3])
+        params = built.params._replace(plant=built.params.plant._replace(friction=friction), controller=controller)
+        _, record = batch_rollout(loop, params, built.initial_state, keys, num_steps, params_axes=axes, state_axes=None)
+        error = record.plant.pose[..., :2] - record.info.command[..., :2]  # (B, steps, 2)
+        return jnp.mean(jnp.sqrt(jnp.sum(error * error, axis=-1) + 1e-12), axis=-1)
+
+    return losses
+
+
 def _float_leaves(tree):
     import jax
     import jax.numpy as jnp
@@ -897,15 +956,17 @@ def run_circle(settings: Settings, log=None, progress=None) -> tuple[list[dict],
         forward, _ = measure_function(circle_forward_function(built, steps, devices > 1), (friction, keys), batch, steps,
                                       devices, "forward", "circle", options)
         gains = circle_gains(built.params.controller).astype(dtype)
-        grad, out = measure_function(jax_value_and_grad(circle_loss_function(built, steps, devices > 1)), (gains, friction, keys),
-                                     batch, steps, devices, "grad", "circle", options)
-        _finish_grad_row(grad, out)
+        grad, ((value, dropped), gradient) = measure_function(
+            kept_value_and_grad(circle_rollout_losses_function(built, steps, devices > 1)), (gains, friction, keys),
+            batch, steps, devices, "grad", "circle", options)
+        _finish_grad_row(grad, (value, gradient))
         retime_interleaved([forward, grad], 1)
         long = {
             "batch": batch, "steps": steps, "forward_s": forward["seconds"], "grad_s": grad["seconds"],
             "grad_over_forward": grad["seconds"] / forward["seconds"], "compile_forward_s": forward["compile_s"],
             "compile_grad_s": grad["compile_s"], "peak_mem_forward_mb": forward["peak_mem_mb"],
             "peak_mem_grad_mb": grad["peak_mem_mb"], "loss": grad["loss"], "grad_finite": grad["grad_finite"],
+            "dropped_rollouts": int(dropped),
         }
     log("circle: counting the step's arithmetic")
     return rows, long, circle_work(built)
@@ -1236,8 +1297,8 @@ def nonfinite_gradient_notes(report: dict) -> list[str]:
     """One line for each timed gradient in ``report`` that came out non-finite (a row's or the 20 s rollout's
     ``grad_finite`` false), so that the printed table does not hide it. The timing still stands: it is the cost of
     computing that gradient. The 20 s circle gradient on loose sand can overflow for a rollout whose crawler spins
-    at high slip (README, Performance); ``jaxtrack tune``'s ``gradients.nonfinite = "drop_rollouts"`` leaves such
-    rollouts out."""
+    at high slip (README, Performance); it is timed as ``jaxtrack tune``'s ``gradients.nonfinite = "drop_rollouts"``
+    computes it (:func:`kept_value_and_grad`), so it is non-finite only when no rollout is kept."""
     notes = [
         f"note: {row['loop']} gradient at batch {row['batch']} is not finite (timed all the same)"
         for row in report["results"]
@@ -1284,7 +1345,10 @@ def run(args: argparse.Namespace) -> int:
     long = report["long_rollout"]
     if long:
         print(f"circle, {long['steps']}-step ({LONG_ROLLOUT_S:g} s) rollout at batch {long['batch']}: grad/fwd "
-              f"{long['grad_over_forward']:.2f} (target <= {GRAD_RATIO_TARGET:g})")
+              f"{long['grad_over_forward']:.2f} (target <= {GRAD_RATIO_TARGET:g})"
+              + (f"; {long['dropped_rollouts']} of {long['batch']} rollouts with a non-finite loss or gradient left "
+                 "out of it (as jaxtrack tune's gradients.nonfinite = \"drop_rollouts\" does)"
+                 if long.get("dropped_rollouts") else ""))
     for line in nonfinite_gradient_notes(report):
         print(line)
     work = report.get("circle_work") or {}

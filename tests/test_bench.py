@@ -326,6 +326,52 @@ def test_circle_numpy_loop_is_the_jax_loop():
                                atol=1e-14)
 
 
+def test_kept_value_and_grad_leaves_out_nonfinite_rollouts_and_counts_them():
+    """:func:`jaxtrack.bench.kept_value_and_grad` (the 20 s rollout's timed gradient) on a closed form: J_b =
+    Σ_k (x_b g_k)², so dJ_b/dg_k = 2 x_b² g_k. A rollout with a NaN loss or an infinite gradient row is counted and
+    left out of the mean and its gradient; with none kept both are NaN."""
+    gains = jnp.asarray([0.5, -2.0, 3.0], F64)
+
+    def losses(rows, x):
+        return jnp.sum((x[:, None] * rows) ** 2, axis=1) + jnp.where(x > 10.0, jnp.nan, 0.0)
+
+    f = jax.jit(bench.kept_value_and_grad(losses))
+    x = jnp.asarray([1.0, 2.0, 3.0], F64)
+    (value, dropped), grad = f(gains, x)
+    assert int(dropped) == 0
+    assert float(value) == pytest.approx(float(np.mean(np.asarray(x) ** 2)) * float(jnp.sum(gains**2)), rel=1e-14)
+    np.testing.assert_allclose(grad, 2.0 * np.mean(np.asarray(x) ** 2) * np.asarray(gains), rtol=1e-14)
+    # x = 11: NaN loss (finite row); x = 1e200: finite loss terms overflow to inf, and so does the gradient row
+    (value, dropped), grad = f(gains, jnp.asarray([1.0, 11.0, 1e200], F64))
+    assert int(dropped) == 2
+    assert float(value) == pytest.approx(float(jnp.sum(gains**2)), rel=1e-14)
+    np.testing.assert_allclose(grad, 2.0 * np.asarray(gains), rtol=1e-14)
+    (value, dropped), grad = f(gains, jnp.asarray([11.0, 12.0, 13.0], F64))
+    assert int(dropped) == 3 and np.isnan(float(value)) and np.all(np.isnan(grad))
+
+
+def test_the_circles_per_rollout_losses_are_its_objectives_terms():
+    """:func:`jaxtrack.bench.circle_rollout_losses_function` (float64, 20 control steps): with the gains copied to
+    every rollout their mean is :func:`~jaxtrack.bench.circle_loss_function`'s objective, and a rollout given other
+    gains gets the loss that those gains give it alone (the reference runs that rollout twice)."""
+    batch, steps = 2, 20
+    built = bench.build_experiment(bench.CIRCLE_CONFIG, "float64")
+    gains = bench.circle_gains(built.params.controller).astype(F64)
+    friction = jnp.asarray(bench.draw_friction(batch), F64)
+    keys = jax.random.split(jax.random.PRNGKey(4), batch)
+    losses = jax.jit(bench.circle_rollout_losses_function(built, steps))
+    objective = jax.jit(bench.circle_loss_function(built, steps))
+
+    same = losses(jnp.broadcast_to(gains, (batch, 4)), friction, keys)
+    assert np.all(np.isfinite(same)) and float(same[0]) != float(same[1])
+    assert float(jnp.mean(same)) == pytest.approx(float(objective(gains, friction, keys)), rel=1e-12)
+    other = gains * jnp.asarray([1.5, 0.7, 1.3, 0.8], F64)
+    mixed = losses(jnp.stack([gains, other]), friction, keys)
+    alone = objective(other, friction.at[0].set(friction[1]), keys.at[0].set(keys[1]))
+    assert float(mixed[0]) == float(same[0])
+    assert float(mixed[1]) == pytest.approx(float(alone), rel=1e-12) and float(mixed[1]) != float(same[1])
+
+
 def test_operation_counts_multiply_loop_bodies():
     # f on a (3,) array: tanh (3 transcendental), a mul and an add (6 arithmetic), a divide inside a scan of length
     # 5 (15), a mul inside a while loop counted at 4 trips (12); the broadcast of the constant is data movement.
