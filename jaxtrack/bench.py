@@ -1049,10 +1049,12 @@ def run_rover(settings: Settings, log=None, progress=None) -> list[dict]:
 # --------------------------------------------------------------------------------------------------------------
 # Arithmetic work per control step and the compute bound it sets (jaxtrack.bench_work)
 
-# Loop trips of 4 Newton iterations per plant sub-step that a 4096-batch circle rollout of 100 control steps takes on
-# average (the Newton loop's final count read back with jax.debug.callback, 2026-12-16: 2.17 over 600 sub-steps, 2.56
-# before the band test of tracked._newton; 2.4 by jax.profiler thunk counts before that).
-NEWTON_TRIPS_MEASURED = 2.17
+# Loop trips of tracked.NEWTON_UNROLL = 2 Newton iterations per plant sub-step that a 4096-batch circle rollout of 100
+# control steps takes on average over its 600 sub-steps and both host devices (the Newton loop's final count read back
+# with jax.debug.callback, 2026-12-24: 4.055 trips, 8.11 iterations, since the iterations' written-out slope; at 4
+# iterations per trip 2.10 trips, 8.40 iterations; 2026-12-16, through jax.jvp: 2.17 trips of 4, 2.56 before the band
+# test of tracked._newton; 2.4 by jax.profiler thunk counts before that).
+NEWTON_TRIPS_MEASURED = 4.055
 
 
 def circle_work(built, steps_per_s: float = STEPS_TARGET) -> dict:

@@ -23,18 +23,42 @@ from jaxtrack.errors import ParameterError
 _SERIES_SWITCH = 0.1  # |a| below which the Taylor series replaces the closed form
 
 
+# f(a) = Σ_k c_k a^k, k = 1..8: a/2! − a²/3! + a³/4! − … − a⁸/9!
+_SERIES_COEFFICIENTS = (1 / 2, -1 / 6, 1 / 24, -1 / 120, 1 / 720, -1 / 5040, 1 / 40320, -1 / 362880)
+
+
 def _shear_fraction_positive(a):
     """f(a) for a >= 0 (dimensionless), exact value and gradient at a = 0."""
     small = a < _SERIES_SWITCH
     a_series = jnp.where(small, a, 0.0)
-    # f(a) = a/2! - a^2/3! + a^3/4! - ... - a^8/9!, Horner form.
-    coefficients = [1 / 2, -1 / 6, 1 / 24, -1 / 120, 1 / 720, -1 / 5040, 1 / 40320, -1 / 362880]
     series = jnp.zeros_like(a_series)
-    for c in reversed(coefficients):
+    for c in reversed(_SERIES_COEFFICIENTS):  # Horner form
         series = (series + c) * a_series
     a_closed = jnp.where(small, 1.0, a)
     closed = 1.0 + jnp.expm1(-a_closed) / a_closed
     return jnp.where(small, series, closed)
+
+
+def shear_fraction_and_slope_positive(a):
+    """f(a) and f'(a) for a >= 0 (dimensionless, any shape), written out: what ``jax.jvp`` of
+    :func:`_shear_fraction_positive` gives, to rounding, in fewer operations (one divide instead of the quotient
+    rule's four; for Newton iterations, :func:`jaxtrack.plants.tracked._crawler_problem`). Series below 0.1:
+    f'(a) = Σ_k k c_k a^(k−1); closed form above, with e = expm1(−a): f = 1 + e/a, f' = −(e + f)/a."""
+    small = a < _SERIES_SWITCH
+    a_series = jnp.where(small, a, 0.0)
+    series = jnp.zeros_like(a_series)
+    for c in reversed(_SERIES_COEFFICIENTS):
+        series = (series + c) * a_series
+    series_slope = jnp.zeros_like(a_series)
+    for k in range(len(_SERIES_COEFFICIENTS), 1, -1):
+        series_slope = (series_slope + k * _SERIES_COEFFICIENTS[k - 1]) * a_series
+    series_slope = series_slope + _SERIES_COEFFICIENTS[0]
+    a_closed = jnp.where(small, 1.0, a)
+    inverse = 1.0 / a_closed
+    em1 = jnp.expm1(-a_closed)
+    closed = 1.0 + em1 * inverse
+    closed_slope = -(em1 + closed) * inverse
+    return jnp.where(small, series, closed), jnp.where(small, series_slope, closed_slope)
 
 
 def shear_fraction(a):

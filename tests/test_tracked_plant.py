@@ -250,6 +250,50 @@ def test_implicit_crawler_solve_residual_below_1e_9_newton(surface, dt):
     assert float(jnp.max(residual)) < 1e-9
 
 
+@pytest.mark.parametrize("surface", ["concrete", "loose_sand"])
+def test_newtons_written_out_slope_is_the_residuals_derivative(surface):
+    """The Newton iterations' residual and slope (``_crawler_problem(...).value_and_slope``, written out) against the
+    residual ``custom_root`` differentiates and its ``jax.jvp``, float64, at 20,000 random states and trial speeds
+    over both branches of the shear law (|a| below and above 0.1), reversal, the slip clip and the motor's back-EMF
+    lines: values within 1e-12 N (rounding of ~10 N terms), slopes within 1e-10 relative, away from the kinks
+    (within 1e-9 m/s of a kink the two sides' slopes may differ)."""
+    params = tracked.default_params(surface, F64)
+    rng = np.random.default_rng(7)
+    states, torques, ground = random_crawler_states(rng, 20000)
+    trial = np.asarray(states.crawler_speed) + rng.choice([1e-4, 1e-2, 0.3, 2.0], (20000, 2)) * rng.standard_normal(
+        (20000, 2))
+    near_ground = ground * (1 + 1e-3 * rng.standard_normal((20000, 2)))  # small slip: the series branch
+    trial = np.where(rng.random((20000, 2)) < 0.2, near_ground, trial)
+
+    def one(speed, ground_speed, torque, trial_speed):
+        problem = tracked._crawler_problem(params, speed, ground_speed, torque, 3e-3)
+        value, slope = jax.jvp(problem.residual, (trial_speed,), (jnp.ones_like(trial_speed),))
+        return value, slope, *problem.value_and_slope(trial_speed)
+
+    value, slope, value_out, slope_out = (np.asarray(x) for x in jax.jit(jax.vmap(jax.vmap(one)))(
+        states.crawler_speed, jnp.asarray(ground), torques, jnp.asarray(trial)))
+    # kinks of the residual in v⁺: |v⁺| = max(|v_g|, ε), the clip at v⁺ = v_g ± max(|v_g|, ε), |v⁺| of the back-EMF
+    # lines' meeting with the torque or the limit; leave out trial speeds within 1e-9 m/s of any of them
+    reach = np.maximum(np.abs(ground), float(params.slip_velocity_floor))
+    v0, stall, limit = float(params.no_load_speed), float(params.stall_torque), float(params.torque_limit)
+    effective = np.clip(np.asarray(torques), -limit, limit)
+    kinks = [reach, -reach, ground + reach, ground - reach, v0 * (1 - effective / stall), -v0 * (1 + effective / stall),
+             v0 * (1 + limit / stall), -v0 * (1 + limit / stall), v0 * (1 - limit / stall), -v0 * (1 - limit / stall)]
+    smooth = np.all([np.abs(trial - k) > 1e-9 for k in kinks], axis=0)
+    assert smooth.mean() > 0.99
+    np.testing.assert_allclose(value_out, value, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(slope_out[smooth], slope[smooth], rtol=1e-10, atol=0)
+    # the sample reaches every regime of the written-out slope
+    a = np.abs(np.clip((trial - ground) / np.maximum(np.abs(trial), reach), -1, 1)) * float(
+        params.contact_length / params.shear_modulus)
+    assert (a < 0.1).sum() > 1000 and (a >= 0.1).sum() > 1000 and (a == float(
+        params.contact_length / params.shear_modulus)).sum() > 1000
+    upper_line, lower_line = stall * (1 - trial / v0), -stall * (1 + trial / v0)
+    on_line = ((np.asarray(torques) > upper_line) & (np.abs(upper_line) < limit)) | (
+        (np.asarray(torques) < lower_line) & (np.abs(lower_line) < limit))
+    assert on_line.sum() > 100  # a back-EMF line binds
+
+
 def test_crawler_solve_does_not_cycle_across_the_traction_sigmoid():
     # A decelerating crawler on a standing track (v_g = 0, F_mt beyond N μ): plain safeguarded Newton from the
     # previous speed alternated forever between 0.258 and −11.57 m/s, both inside its bracket (residual 29 N).

@@ -84,11 +84,11 @@ import numpy as np
 
 from jaxtrack import small_linalg
 from jaxtrack.errors import ParameterError, check_ranges, fill_defaults
-from jaxtrack.terrain import track_traction
+from jaxtrack.terrain import shear_fraction_and_slope_positive, track_traction
 
 LATERAL_QUADRATURE_NODES = 8
 CRAWLER_SOLVER_ITERATIONS = 16
-NEWTON_UNROLL = 4  # Newton iterations per loop trip (fewer loop-carried copies; the early exit is tested per trip)
+NEWTON_UNROLL = 2  # Newton iterations per loop trip (fewer loop-carried copies; the early exit is tested per trip)
 NEWTON_TOLERANCE_ULPS = 4  # an element stops after a Newton step of at most this many ulps of max(|v⁺|, ε)
 NEWTON_BAND_ULPS = 1  # ... or once its bracket is within this many ulps of the residual's rounding band (see _newton)
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(LATERAL_QUADRATURE_NODES)
@@ -396,6 +396,7 @@ def _solve_crawler_speed(params: TrackedParams, crawler_speed, ground_speed, tor
 
 class _CrawlerProblem(NamedTuple):
     residual: Any
+    value_and_slope: Any
     bracket: Any
 
 
@@ -404,6 +405,14 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
 
     The motor force is implicit too (its back-EMF line is as stiff as the traction: τ_s/(R² v_0) ≈ 800 N s/m
     against J_c/h ≈ 2.5 N s/m); it is non-increasing in v⁺, so the residual stays increasing.
+
+    ``residual`` is the one ``custom_root`` differentiates, written with the module's force laws. The bracket and
+    the Newton iterations use ``value_and_slope``: the same residual and its derivative in v⁺ written out, with the
+    step's constants (J_c/h, L/K, N μ, 1/v_0, 1/R, max(|v_g|, ε)) formed once outside the loop and each reciprocal
+    taken once. They agree with ``residual`` and its ``jax.jvp`` to rounding wherever the residual is smooth
+    (``tests/test_tracked_plant.py``); at a kink the slope is one side's, which the safeguarded iteration does not
+    need to be more than. Measured on the circle loop's optimised program: a Newton iteration through ``jax.jvp``
+    was 170 elementwise operations with 17 divides in its largest kernel.
     """
     mass = crawler_mass(params)
     traction_bound = crawler_normal_force(params) * params.friction
@@ -413,6 +422,39 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         force, _ = driving_forces(params, speed, ground_speed)
         applied = motor_force(params, torque, speed)
         return mass * (speed - crawler_speed) / dt - applied + force
+
+    mass_rate = mass / dt  # J_c/h [N s/m]
+    slip_scale = params.contact_length / params.shear_modulus  # L/K
+    traction_scale = traction_bound  # N μ [N]
+    inverse_no_load = 1.0 / params.no_load_speed
+    inverse_radius = 1.0 / params.sprocket_radius
+    line_slope = params.stall_torque * inverse_no_load * inverse_radius  # −dF_mt/dv⁺ on a back-EMF line [N s/m]
+    limit = params.torque_limit
+    ground_floor = jnp.maximum(jnp.abs(ground_speed), params.slip_velocity_floor)  # max(|v_g|, ε)
+
+    def value_and_slope(speed):
+        """(r(v⁺), dr/dv⁺) of ``residual``, written out (above)."""
+        speed_abs = jnp.abs(speed)
+        denominator = jnp.maximum(speed_abs, ground_floor)
+        inverse = 1.0 / denominator
+        ratio = (speed - ground_speed) * inverse
+        a = jnp.clip(ratio, -1.0, 1.0) * slip_scale
+        positive = a >= 0
+        fraction, fraction_slope = shear_fraction_and_slope_positive(jnp.where(positive, a, -a))
+        force = traction_scale * jnp.where(positive, fraction, -fraction)
+        # dλ/dv⁺ inside the clip: (1 − λ dD/dv⁺)/D, dD/dv⁺ = sign(v⁺) where the denominator D is |v⁺|.
+        d_denominator = jnp.where(speed_abs >= ground_floor, jnp.sign(speed), 0.0)
+        d_slip = jnp.where(jnp.abs(ratio) < 1.0, (1.0 - ratio * d_denominator) * inverse, 0.0)
+        d_force = (traction_scale * slip_scale) * fraction_slope * d_slip
+        upper_line = params.stall_torque * (1.0 - speed * inverse_no_load)
+        lower_line = -params.stall_torque * (1.0 + speed * inverse_no_load)
+        upper = jnp.clip(upper_line, -limit, limit)
+        lower = jnp.clip(lower_line, -limit, limit)
+        bounded = jnp.minimum(jnp.maximum(torque, lower), upper)
+        on_line = ((bounded == upper_line) & (jnp.abs(upper_line) < limit)) | (
+            (bounded == lower_line) & (jnp.abs(lower_line) < limit))
+        value = mass_rate * (speed - crawler_speed) - bounded * inverse_radius + force
+        return value, mass_rate + d_force + jnp.where(on_line, line_slope, 0.0)
 
     def bracket():
         """(guess, low, high, band): the bracket narrowed at the kinks, the monotone Newton start, and the
@@ -431,7 +473,7 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
             beyond,
             -beyond,
         ):
-            value = residual(kink)
+            value, _ = value_and_slope(kink)
             low = jnp.where((value <= 0) & (kink > low), kink, low)
             high = jnp.where((value >= 0) & (kink < high), kink, high)
         # Start Newton on the side from which it converges monotonically. λ(v⁺) is non-decreasing, concave for
@@ -443,14 +485,14 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         # tells on which side of each the root lies and narrows the bracket (fewer iterations).
         reach = jnp.maximum(jnp.abs(ground_speed), params.slip_velocity_floor)
         for kink in (-reach, reach, ground_speed - reach, ground_speed + reach, ground_speed):
-            value = residual(kink)
+            value, _ = value_and_slope(kink)
             low = jnp.where((value <= 0) & (kink > low), kink, low)
             high = jnp.where((value >= 0) & (kink < high), kink, high)
         band = 2.0 * (jnp.abs(crawler_speed) + reach_of_forces)
         # ``value`` is r(v_g) here (last point): the root lies on the concave side when it is <= 0.
         return jnp.where(value <= 0, low, high), low, high, band
 
-    return _CrawlerProblem(residual, bracket)
+    return _CrawlerProblem(residual, value_and_slope, bracket)
 
 
 @jax.custom_batching.custom_vmap
@@ -494,9 +536,10 @@ def _newton(problems, starts, scale):
     """Safeguarded Newton iterations on each problem from its (guess, low, high, band), elementwise; returns the
     speeds.
 
-    One iteration: r, r' = jvp of the residual; step = r/r'; the bracket end on the side of r's sign moves to the
-    iterate (r' ≥ J_c/h > 0, so sign(step) = sign(r), and the step's sign is tested); the Newton point is taken when
-    it lies inside the bracket and the step is shorter than the bracket, else the bracket's midpoint.
+    One iteration: r, r' = the residual and its slope (``value_and_slope``, :func:`_crawler_problem`); step = r/r';
+    the bracket end on the side of r's sign moves to the iterate (r' ≥ J_c/h > 0, so sign(step) = sign(r), and the
+    step's sign is tested); the Newton point is taken when it lies inside the bracket and the step is shorter than
+    the bracket, else the bracket's midpoint.
 
     Each element stops on its own (it is frozen: later iterations leave its speed unchanged) after the first
     iteration whose Newton step was taken and no longer than :data:`NEWTON_TOLERANCE_ULPS` units in the last place
@@ -540,7 +583,7 @@ def _newton(problems, starts, scale):
 
     def newton(problem, resolution, carry):
         speed, low, high, done = carry
-        value, slope = jax.jvp(problem.residual, (speed,), (jnp.ones_like(speed),))
+        value, slope = problem.value_and_slope(speed)
         step = value / slope
         new_low = jnp.where(step <= 0, speed, low)
         new_high = jnp.where(step >= 0, speed, high)
