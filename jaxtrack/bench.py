@@ -133,6 +133,10 @@ ROVER_VARIANT = "vfc"  # the rover rows run VFC (both ADRC loops act; IKC's grad
 ROVER_CONFIG = "pdw_task1.toml"
 LONG_ROLLOUT_S = 20.0  # the grad/fwd ratio of a full 20 s rollout (6667 control steps of the circle)
 LONG_ROLLOUT_BATCH = 64
+# Alternating forward/gradient repeats of the 20 s rollout after its first calls (best of each kept): with one, its
+# grad/fwd ranged 4.52-5.74 in three bench runs within an hour on the 2-core VM (2026-12-24), while in-process
+# alternation put it at 3.9-4.3.
+LONG_ROLLOUT_ROUNDS = 3
 STEPS_TARGET = 5e6  # closed-loop control steps per second of the circle loop at batch 4096
 QUICK_BATCHES = (1, 64, 4096)
 DEFAULT_STEPS = 100
@@ -960,7 +964,7 @@ def run_circle(settings: Settings, log=None, progress=None) -> tuple[list[dict],
             kept_value_and_grad(circle_rollout_losses_function(built, steps, devices > 1)), (gains, friction, keys),
             batch, steps, devices, "grad", "circle", options)
         _finish_grad_row(grad, (value, gradient))
-        retime_interleaved([forward, grad], 1)
+        retime_interleaved([forward, grad], LONG_ROLLOUT_ROUNDS)
         long = {
             "batch": batch, "steps": steps, "forward_s": forward["seconds"], "grad_s": grad["seconds"],
             "grad_over_forward": grad["seconds"] / forward["seconds"], "compile_forward_s": forward["compile_s"],

@@ -555,8 +555,9 @@ def _newton(problems, starts, scale):
     3e-7 m/s, above 4 ulps of a 0.4 m/s speed (2e-7 m/s), and the iterates cycle across the root with the bracket
     closing on them. Measured at batch 4096 on the circle loop: the NumPy twin had some element run all 16
     iterations in 331 of 600 sub-steps (none with the band test, 52 sub-steps needing a 9th iteration); the JAX
-    loop ran 2.56 trips per sub-step on average, 2.17 with the band test. Monotone Newton steps approach the root
-    from one side and leave the bracket wide, so the band test does not cut them short (the float64-root tests
+    loop ran 2.56 trips of 4 iterations per sub-step on average, 2.17 with the band test (2026-12-16, slopes by
+    jvp; 4.06 trips of 2 since 2026-12-24). Monotone Newton steps approach the root from one side and leave the
+    bracket wide, so the band test does not cut them short (the float64-root tests
     in ``tests/test_tracked_plant.py``). What it does not catch: an iterate that creeps towards the root by steps
     inside the band without crossing it (8 of the 65,536 spinning-up problems of the test, in JAX's rounding); it
     stops at the iteration limit, within the band. Measured over the bundled circle sweep's ground range (an 8 × 8
