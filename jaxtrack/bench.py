@@ -148,7 +148,7 @@ CONTROL_PERIOD = 0.003
 SUBSTEPS = 6
 SURFACE = "loose_sand"
 FRICTION_RANGE = (0.4, 0.6)
-SPEEDUP_TARGET = 10.0
+SPEEDUP_TARGET = 10.0  # the crawler loop's (the engine's bench, before the full loops existed)
 CIRCLE_SPEEDUP_TARGET = 20.0
 GRAD_RATIO_TARGET = 5.0
 TARGET_BATCH = 4096
@@ -1346,7 +1346,8 @@ def run(args: argparse.Namespace) -> int:
     if report["speedup_4096"] is not None:
         print(
             f"crawler loop speedup over NumPy at batch {TARGET_BATCH}: {report['speedup_4096']:.1f}x "
-            f"(target {SPEEDUP_TARGET:g}x)"
+            f"(target {SPEEDUP_TARGET:g}x for this loop; {CIRCLE_SPEEDUP_TARGET:g}x for the full circle loop, "
+            "--loop circle)"
         )
     long = report["long_rollout"]
     if long:
