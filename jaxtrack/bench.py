@@ -627,13 +627,9 @@ def circle_loss_function(built, num_steps: int, sharded: bool = False):
     friction range the exact ones overflow on some 20 s rollouts, ``training/tune.py``)."""
     import jax.numpy as jnp
 
-    from jaxtrack import tuning
-    from jaxtrack.surrogates import Gradients, Treatments
-
     axes = circle_params_axes(built)
     batch_rollout = batch_rollout_function(sharded)
-    loop = tuning.POSITION.with_gradient_treatment(built.loop, "straight_through",
-                                                   Treatments(Gradients("surrogate", 0.05)))
+    loop = _circle_gradient_loop(built)
 
     def loss(gains, friction, keys):
         params = built.params._replace(
@@ -641,10 +637,26 @@ def circle_loss_function(built, num_steps: int, sharded: bool = False):
             controller=_with_circle_gains(built.params.controller, gains),
         )
         _, record = batch_rollout(loop, params, built.initial_state, keys, num_steps, params_axes=axes, state_axes=None)
-        error = record.plant.pose[..., :2] - record.info.command[..., :2]
-        return jnp.mean(jnp.sqrt(jnp.sum(error * error, axis=-1) + 1e-12))
+        return jnp.mean(_tracking_distances(record))
 
     return loss
+
+
+def _circle_gradient_loop(built):
+    """The circle loop with the gradient treatment the bench's gradients use (:func:`circle_loss_function`)."""
+    from jaxtrack import tuning
+    from jaxtrack.surrogates import Gradients, Treatments
+
+    return tuning.POSITION.with_gradient_treatment(built.loop, "straight_through",
+                                                   Treatments(Gradients("surrogate", 0.05)))
+
+
+def _tracking_distances(record):
+    """(B, steps) [m] distances |p(t_k) − p_cmd(t_k)| of a batched record (smoothed at 0 for the gradient)."""
+    import jax.numpy as jnp
+
+    error = record.plant.pose[..., :2] - record.info.command[..., :2]
+    return jnp.sqrt(jnp.sum(error * error, axis=-1) + 1e-12)
 
 
 def kept_value_and_grad(rollout_losses):
@@ -683,15 +695,11 @@ def circle_rollout_losses_function(built, num_steps: int, sharded: bool = False)
     over 20 s on loose sand a few rollouts overflow (README, Performance), and the kept mean is what a tuner uses."""
     import jax.numpy as jnp
 
-    from jaxtrack import tuning
-    from jaxtrack.surrogates import Gradients, Treatments
-
     gain_axes = type(built.params.controller)(*([None] * len(built.params.controller)))._replace(
         position_p=0, force_p=0, force_i=0)
     axes = circle_params_axes(built)._replace(controller=gain_axes)
     batch_rollout = batch_rollout_function(sharded)
-    loop = tuning.POSITION.with_gradient_treatment(built.loop, "straight_through",
-                                                   Treatments(Gradients("surrogate", 0.05)))
+    loop = _circle_gradient_loop(built)
 
     def losses(rows, friction, keys):
         controller = built.params.controller
@@ -700,8 +708,7 @@ def circle_rollout_losses_function(built, num_steps: int, sharded: bool = False)
                                          force_p=rows[:, 2], force_i=rows[:, 3])
         params = built.params._replace(plant=built.params.plant._replace(friction=friction), controller=controller)
         _, record = batch_rollout(loop, params, built.initial_state, keys, num_steps, params_axes=axes, state_axes=None)
-        error = record.plant.pose[..., :2] - record.info.command[..., :2]  # (B, steps, 2)
-        return jnp.mean(jnp.sqrt(jnp.sum(error * error, axis=-1) + 1e-12), axis=-1)
+        return jnp.mean(_tracking_distances(record), axis=-1)
 
     return losses
 

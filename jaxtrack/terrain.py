@@ -27,14 +27,20 @@ _SERIES_SWITCH = 0.1  # |a| below which the Taylor series replaces the closed fo
 _SERIES_COEFFICIENTS = (1 / 2, -1 / 6, 1 / 24, -1 / 120, 1 / 720, -1 / 5040, 1 / 40320, -1 / 362880)
 
 
-def _shear_fraction_positive(a):
-    """f(a) for a >= 0 (dimensionless), exact value and gradient at a = 0."""
+def _branches(a):
+    """(small, a_series, series, a_closed) of f(a), a >= 0: which elements take the series, the safe arguments of
+    both branches (the "double where"), and the series value in Horner form."""
     small = a < _SERIES_SWITCH
     a_series = jnp.where(small, a, 0.0)
     series = jnp.zeros_like(a_series)
-    for c in reversed(_SERIES_COEFFICIENTS):  # Horner form
+    for c in reversed(_SERIES_COEFFICIENTS):
         series = (series + c) * a_series
-    a_closed = jnp.where(small, 1.0, a)
+    return small, a_series, series, jnp.where(small, 1.0, a)
+
+
+def _shear_fraction_positive(a):
+    """f(a) for a >= 0 (dimensionless), exact value and gradient at a = 0."""
+    small, _, series, a_closed = _branches(a)
     closed = 1.0 + jnp.expm1(-a_closed) / a_closed
     return jnp.where(small, series, closed)
 
@@ -44,16 +50,11 @@ def shear_fraction_and_slope_positive(a):
     :func:`_shear_fraction_positive` gives, to rounding, in fewer operations (one divide instead of the quotient
     rule's four; for Newton iterations, :func:`jaxtrack.plants.tracked._crawler_problem`). Series below 0.1:
     f'(a) = Σ_k k c_k a^(k−1); closed form above, with e = expm1(−a): f = 1 + e/a, f' = −(e + f)/a."""
-    small = a < _SERIES_SWITCH
-    a_series = jnp.where(small, a, 0.0)
-    series = jnp.zeros_like(a_series)
-    for c in reversed(_SERIES_COEFFICIENTS):
-        series = (series + c) * a_series
+    small, a_series, series, a_closed = _branches(a)
     series_slope = jnp.zeros_like(a_series)
     for k in range(len(_SERIES_COEFFICIENTS), 1, -1):
         series_slope = (series_slope + k * _SERIES_COEFFICIENTS[k - 1]) * a_series
     series_slope = series_slope + _SERIES_COEFFICIENTS[0]
-    a_closed = jnp.where(small, 1.0, a)
     inverse = 1.0 / a_closed
     em1 = jnp.expm1(-a_closed)
     closed = 1.0 + em1 * inverse

@@ -425,7 +425,6 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
 
     mass_rate = mass / dt  # J_c/h [N s/m]
     slip_scale = params.contact_length / params.shear_modulus  # L/K
-    traction_scale = traction_bound  # N μ [N]
     inverse_no_load = 1.0 / params.no_load_speed
     inverse_radius = 1.0 / params.sprocket_radius
     line_slope = params.stall_torque * inverse_no_load * inverse_radius  # −dF_mt/dv⁺ on a back-EMF line [N s/m]
@@ -441,11 +440,11 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         a = jnp.clip(ratio, -1.0, 1.0) * slip_scale
         positive = a >= 0
         fraction, fraction_slope = shear_fraction_and_slope_positive(jnp.where(positive, a, -a))
-        force = traction_scale * jnp.where(positive, fraction, -fraction)
+        force = traction_bound * jnp.where(positive, fraction, -fraction)
         # dλ/dv⁺ inside the clip: (1 − λ dD/dv⁺)/D, dD/dv⁺ = sign(v⁺) where the denominator D is |v⁺|.
         d_denominator = jnp.where(speed_abs >= ground_floor, jnp.sign(speed), 0.0)
         d_slip = jnp.where(jnp.abs(ratio) < 1.0, (1.0 - ratio * d_denominator) * inverse, 0.0)
-        d_force = (traction_scale * slip_scale) * fraction_slope * d_slip
+        d_force = (traction_bound * slip_scale) * fraction_slope * d_slip
         upper_line = params.stall_torque * (1.0 - speed * inverse_no_load)
         lower_line = -params.stall_torque * (1.0 + speed * inverse_no_load)
         upper = jnp.clip(upper_line, -limit, limit)
@@ -483,7 +482,7 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         # never overshoots the root. Started on the other side, it jumps across the steep traction sigmoid from one
         # flat end to the other and can cycle. The residual is increasing, so its sign at v_g and at the kinks
         # tells on which side of each the root lies and narrows the bracket (fewer iterations).
-        reach = jnp.maximum(jnp.abs(ground_speed), params.slip_velocity_floor)
+        reach = ground_floor
         for kink in (-reach, reach, ground_speed - reach, ground_speed + reach, ground_speed):
             value, _ = value_and_slope(kink)
             low = jnp.where((value <= 0) & (kink > low), kink, low)
