@@ -257,10 +257,14 @@ def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, torque, dt):
         -beyond,
     )
     reach = np.maximum(np.abs(ground), c.floor_2)
-    for kink in (*motor_kinks, -reach, reach, ground - reach, ground + reach, ground):
+    for kink in (*motor_kinks, -reach, reach, ground - reach, ground + reach):
         value, _ = residual(kink)
         low = np.where((value <= 0) & (kink > low), kink, low)
         high = np.where((value >= 0) & (kink < high), kink, high)
+    # At v_g the slip and so the traction are zero (tracked._crawler_problem): the residual without it.
+    value = mass * (ground - crawler_speed) / dt - motor_force(c, torque, ground)[0]
+    low = np.where((value <= 0) & (ground > low), ground, low)
+    high = np.where((value >= 0) & (ground < high), ground, high)
     speed = np.where(value <= 0, low, high)  # value = r(v_g): the root is on the concave side when <= 0
     band = 2.0 * (np.abs(crawler_speed) + reach_of_forces)  # M h / J_c (tracked._crawler_problem)
     tolerance_factor = NEWTON_TOLERANCE_ULPS * np.finfo(speed.dtype).eps

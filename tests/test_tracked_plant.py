@@ -294,6 +294,53 @@ def test_newtons_written_out_slope_is_the_residuals_derivative(surface):
     assert on_line.sum() > 100  # a back-EMF line binds
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, F64])
+def test_brackets_known_reciprocals_give_the_generic_bracket_bitwise(dtype):
+    """The bracket (``_crawler_problem(...).bracket``) evaluates the residual at the slip kinks ±m and v_g ± m with
+    the reciprocals 1/max(|v⁺|, m) known in advance (m = max(|v_g|, ε): 1/m, or 1/(|v_g| + m) at the kink farther
+    from 0) and at v_g without the traction (zero slip). Against the bracket from the generic residual at the same
+    kinks: bitwise the same start, ends and band, in float32 and float64, over random states, ground speeds of
+    both signs, exactly 0, at ±ε and just inside and outside it."""
+    params = tracked.default_params("loose_sand", dtype)
+    rng = np.random.default_rng(11)
+    states, torques, ground = random_crawler_states(rng, 20000)
+    floor = float(params.slip_velocity_floor)
+    edge = rng.choice([0.0, floor, -floor, 0.5 * floor, -0.5 * floor, floor * (1 + 1e-6), -floor * (1 - 1e-6)],
+                      (20000, 2))
+    ground = np.where(rng.random((20000, 2)) < 0.3, edge, ground)
+    crawler_speed = jnp.asarray(states.crawler_speed, dtype)
+    ground, torques = jnp.asarray(ground, dtype), jnp.asarray(torques, dtype)
+    dt = jnp.asarray(3e-3, dtype)
+
+    def both(speed, ground_speed, torque):
+        problem = tracked._crawler_problem(params, speed, ground_speed, torque, dt)
+        low, high = problem.bracket()[1:3]
+        # the generic bracket: the residual at the motor kinks' ends (the same code) and then at all five slip
+        # kinks through value_and_slope, as before the reciprocals were shared
+        reach_of_forces = dt * (params.torque_limit / params.sprocket_radius + tracked.crawler_normal_force(params)
+                                * params.friction) / tracked.crawler_mass(params)
+        lo, hi = speed - reach_of_forces, speed + reach_of_forces
+        effective = jnp.clip(torque, -params.torque_limit, params.torque_limit)
+        beyond = params.no_load_speed * (1.0 + params.torque_limit / params.stall_torque)
+        reach = jnp.maximum(jnp.abs(ground_speed), params.slip_velocity_floor)
+        for kink in (params.no_load_speed * (1.0 - effective / params.stall_torque),
+                     -params.no_load_speed * (1.0 + effective / params.stall_torque), beyond, -beyond,
+                     -reach, reach, ground_speed - reach, ground_speed + reach, ground_speed):
+            value = problem.value_and_slope(kink)[0]
+            lo = jnp.where((value <= 0) & (kink > lo), kink, lo)
+            hi = jnp.where((value >= 0) & (kink < hi), kink, hi)
+        return problem.bracket()[:3], (jnp.where(value <= 0, lo, hi), lo, hi)
+
+    shared, generic = jax.jit(jax.vmap(jax.vmap(both)))(crawler_speed, ground, torques)
+    for got, expected, name in zip(shared, generic, ("start", "low", "high")):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(expected), err_msg=name)
+    # the draw reaches every slip kink as a bracket end, where a wrong reciprocal would show
+    g, reach = np.asarray(ground), np.maximum(np.abs(np.asarray(ground)), floor)
+    ends = np.concatenate([np.asarray(generic[1]), np.asarray(generic[2])])
+    for kink in (g, -reach, reach, g - reach, g + reach):
+        assert np.sum(ends == np.concatenate([kink, kink])) > 100
+
+
 def test_crawler_solve_does_not_cycle_across_the_traction_sigmoid():
     # A decelerating crawler on a standing track (v_g = 0, F_mt beyond N μ): plain safeguarded Newton from the
     # previous speed alternated forever between 0.258 and −11.57 m/s, both inside its bracket (residual 29 N).

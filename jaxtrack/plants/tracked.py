@@ -431,20 +431,8 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
     limit = params.torque_limit
     ground_floor = jnp.maximum(jnp.abs(ground_speed), params.slip_velocity_floor)  # max(|v_g|, ε)
 
-    def value_and_slope(speed):
-        """(r(v⁺), dr/dv⁺) of ``residual``, written out (above)."""
-        speed_abs = jnp.abs(speed)
-        denominator = jnp.maximum(speed_abs, ground_floor)
-        inverse = 1.0 / denominator
-        ratio = (speed - ground_speed) * inverse
-        a = jnp.clip(ratio, -1.0, 1.0) * slip_scale
-        positive = a >= 0
-        fraction, fraction_slope = shear_fraction_and_slope_positive(jnp.where(positive, a, -a))
-        force = traction_bound * jnp.where(positive, fraction, -fraction)
-        # dλ/dv⁺ inside the clip: (1 − λ dD/dv⁺)/D, dD/dv⁺ = sign(v⁺) where the denominator D is |v⁺|.
-        d_denominator = jnp.where(speed_abs >= ground_floor, jnp.sign(speed), 0.0)
-        d_slip = jnp.where(jnp.abs(ratio) < 1.0, (1.0 - ratio * d_denominator) * inverse, 0.0)
-        d_force = (traction_bound * slip_scale) * fraction_slope * d_slip
+    def motor_torque(speed):
+        """(τ, on_line): the motor torque at v⁺ [N m] and whether it lies on a back-EMF line (slope −line_slope R)."""
         upper_line = params.stall_torque * (1.0 - speed * inverse_no_load)
         lower_line = -params.stall_torque * (1.0 + speed * inverse_no_load)
         upper = jnp.clip(upper_line, -limit, limit)
@@ -452,6 +440,33 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         bounded = jnp.minimum(jnp.maximum(torque, lower), upper)
         on_line = ((bounded == upper_line) & (jnp.abs(upper_line) < limit)) | (
             (bounded == lower_line) & (jnp.abs(lower_line) < limit))
+        return bounded, on_line
+
+    def traction(speed, inverse):
+        """(F_dr [N], λ before its clip, f'(|a|)) at v⁺ [m/s], given inverse = 1/max(|v⁺|, m) [s/m]."""
+        ratio = (speed - ground_speed) * inverse
+        a = jnp.clip(ratio, -1.0, 1.0) * slip_scale
+        positive = a >= 0
+        fraction, fraction_slope = shear_fraction_and_slope_positive(jnp.where(positive, a, -a))
+        return traction_bound * jnp.where(positive, fraction, -fraction), ratio, fraction_slope
+
+    def value_with(speed, inverse):
+        """r(v⁺) given inverse = 1/max(|v⁺|, m), a reciprocal the caller may know (the bracket's kinks)."""
+        force, _, _ = traction(speed, inverse)
+        bounded, _ = motor_torque(speed)
+        return mass_rate * (speed - crawler_speed) - bounded * inverse_radius + force
+
+    def value_and_slope(speed):
+        """(r(v⁺), dr/dv⁺) of ``residual``, written out (above)."""
+        speed_abs = jnp.abs(speed)
+        denominator = jnp.maximum(speed_abs, ground_floor)
+        inverse = 1.0 / denominator
+        force, ratio, fraction_slope = traction(speed, inverse)
+        # dλ/dv⁺ inside the clip: (1 − λ dD/dv⁺)/D, dD/dv⁺ = sign(v⁺) where the denominator D is |v⁺|.
+        d_denominator = jnp.where(speed_abs >= ground_floor, jnp.sign(speed), 0.0)
+        d_slip = jnp.where(jnp.abs(ratio) < 1.0, (1.0 - ratio * d_denominator) * inverse, 0.0)
+        d_force = (traction_bound * slip_scale) * fraction_slope * d_slip
+        bounded, on_line = motor_torque(speed)
         value = mass_rate * (speed - crawler_speed) - bounded * inverse_radius + force
         return value, mass_rate + d_force + jnp.where(on_line, line_slope, 0.0)
 
@@ -482,11 +497,27 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         # never overshoots the root. Started on the other side, it jumps across the steep traction sigmoid from one
         # flat end to the other and can cycle. The residual is increasing, so its sign at v_g and at the kinks
         # tells on which side of each the root lies and narrows the bracket (fewer iterations).
+        #
+        # The denominators max(|v⁺|, m) at these kinks are known: m at ±m, m at the kink of g ± m nearer to 0 and
+        # |v_g| + m at the farther one (|g ± m| = |g| + m there, in floating point too), so two reciprocals serve
+        # the four; at v_g the slip and hence the traction are zero.
         reach = ground_floor
-        for kink in (-reach, reach, ground_speed - reach, ground_speed + reach, ground_speed):
-            value, _ = value_and_slope(kink)
+        inverse_reach = 1.0 / reach
+        inverse_far = 1.0 / (jnp.abs(ground_speed) + reach)
+        ahead = ground_speed >= 0
+        for kink, inverse in (
+            (-reach, inverse_reach),
+            (reach, inverse_reach),
+            (ground_speed - reach, jnp.where(ahead, inverse_reach, inverse_far)),
+            (ground_speed + reach, jnp.where(ahead, inverse_far, inverse_reach)),
+        ):
+            value = value_with(kink, inverse)
             low = jnp.where((value <= 0) & (kink > low), kink, low)
             high = jnp.where((value >= 0) & (kink < high), kink, high)
+        kink = ground_speed
+        value = mass_rate * (kink - crawler_speed) - motor_torque(kink)[0] * inverse_radius
+        low = jnp.where((value <= 0) & (kink > low), kink, low)
+        high = jnp.where((value >= 0) & (kink < high), kink, high)
         band = 2.0 * (jnp.abs(crawler_speed) + reach_of_forces)
         # ``value`` is r(v_g) here (last point): the root lies on the concave side when it is <= 0.
         return jnp.where(value <= 0, low, high), low, high, band
