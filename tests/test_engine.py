@@ -298,6 +298,22 @@ def closed_loop_directional_derivative(plant_params, tangent):
     return jax.jvp(lambda p: closed_loop_cost(p)[0], (plant_params,), (tangent,))[1]
 
 
+def test_reverse_mode_keeps_the_implicit_roots_instead_of_rerunning_the_newton_solve(monkeypatch):
+    """``engine.REMAT_POLICY`` saves the values tagged ``IMPLICIT_ROOT`` (the crawler Newton's roots) at every
+    checkpointed control step: the reverse-mode program then holds one while loop fewer (the Newton's recompute
+    in the backward pass is gone), and its float64 gradient is the one that recomputes everything, to 1e-12."""
+    saved = closed_loop_gradient.lower(GRAD_PARAMS.plant)
+    monkeypatch.setattr(engine, "REMAT_POLICY", None)  # jax.checkpoint's default: save nothing, recompute all
+    recompute_all = jax.jit(jax.grad(lambda p: closed_loop_cost(p)[0])).lower(GRAD_PARAMS.plant)
+    loops = [lowered.as_text().count("stablehlo.while") for lowered in (saved, recompute_all)]
+    assert loops[0] == loops[1] - 1, loops
+    gradients = [lowered.compile()(GRAD_PARAMS.plant) for lowered in (saved, recompute_all)]
+    for field in ("mass", "friction", "shear_modulus", "contact_length"):
+        expected = float(getattr(gradients[1], field))
+        assert expected != 0.0, field
+        assert float(getattr(gradients[0], field)) == pytest.approx(expected, rel=1e-12), field
+
+
 def test_closed_loop_gradient_matches_central_differences():
     # Honest scope: the controller reads only the encoders, whose floor has zero derivative, so the gradient is the
     # derivative with the encoder counts held — the plant's response to the parameter under the torques the

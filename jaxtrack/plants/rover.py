@@ -178,9 +178,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name
 
 from jaxtrack import small_linalg
 from jaxtrack import terramechanics as tm
+from jaxtrack.engine_names import IMPLICIT_ROOT
 from jaxtrack.errors import ParameterError, check_ranges, fill_defaults
 
 NUM_WHEELS = 3
@@ -1072,8 +1074,15 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
     def residual(new_fast):
         return new_fast - fast - dt * _fast_rhs(params, frozen, new_fast)[0]
 
+    # The Newton solve, outside ``custom_root`` (which differentiates the residual, not the iterations) on
+    # stop-gradient inputs, its result tagged for the engine's checkpoint policy: reverse mode keeps it instead of
+    # re-running the iterations when it recomputes the step. ``custom_root`` starts from ``fast`` as its guess.
+    final = _newton(functools.partial(_linearise_step, *jax.lax.stop_gradient((params, frozen, fast, dt))),
+                    jax.lax.stop_gradient(fast), state.entry_angle)
+    final = checkpoint_name(final, IMPLICIT_ROOT)
+
     def solve(_, guess):
-        final = _newton(functools.partial(_linearise_step, params, frozen, fast, dt), guess, state.entry_angle)
+        del guess  # the root above
         # The flag as a float: custom_root gives its aux a zero tangent of the aux's own dtype (bool breaks jvp).
         return final.point, (final.contact, jnp.where(final.converged, 0.0, 1.0).astype(dtype), final.entry)
 

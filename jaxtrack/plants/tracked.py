@@ -81,8 +81,10 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name
 
 from jaxtrack import small_linalg
+from jaxtrack.engine_names import IMPLICIT_ROOT
 from jaxtrack.errors import ParameterError, check_ranges, fill_defaults
 from jaxtrack.terrain import shear_fraction_and_slope_positive, track_traction
 
@@ -381,10 +383,14 @@ def _solve_crawler_speed(params: TrackedParams, crawler_speed, ground_speed, tor
     def residual(speeds):
         return tuple(problem.residual(speed) for problem, speed in zip(problems, speeds))
 
+    # The Newton roots, computed outside ``custom_root`` (not differentiated) and tagged for the engine's checkpoint
+    # policy: reverse mode then keeps them instead of re-running the iterations when it recomputes the step.
+    roots = _crawler_newton(*jax.lax.stop_gradient((params, crawler_speed, ground_speed, torque)), dt)
+    roots = checkpoint_name(roots, IMPLICIT_ROOT)
+
     def solve(residual_fn, _initial_guess):
-        del residual_fn  # the same residuals, evaluated side by side by _crawler_newton
-        speeds = _crawler_newton(params, crawler_speed, ground_speed, torque, dt)
-        return speeds[0], speeds[1]
+        del residual_fn  # the roots above
+        return roots[0], roots[1]
 
     def tangent_solve(linear_fn, rhs):
         # The residual of crawler i depends on v_i⁺ only: the Jacobian is diagonal, read off with a ones tangent.
