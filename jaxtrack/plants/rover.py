@@ -1078,7 +1078,7 @@ def step(params: RoverParams, state: RoverState, control: RoverControl, dt) -> t
     # stop-gradient inputs, its result tagged for the engine's checkpoint policy: reverse mode keeps it instead of
     # re-running the iterations when it recomputes the step. ``custom_root`` starts from ``fast`` as its guess.
     final = _newton(functools.partial(_linearise_step, *jax.lax.stop_gradient((params, frozen, fast, dt))),
-                    jax.lax.stop_gradient(fast), state.entry_angle)
+                    *jax.lax.stop_gradient((fast, state.entry_angle)))
     final = checkpoint_name(final, IMPLICIT_ROOT)
 
     def solve(_, guess):
