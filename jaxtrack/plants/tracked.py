@@ -456,11 +456,14 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         fraction, fraction_slope = shear_fraction_and_slope_positive(jnp.where(positive, a, -a))
         return traction_bound * jnp.where(positive, fraction, -fraction), ratio, fraction_slope
 
+    def value_without_traction(speed):
+        """r(v⁺) − F_dr(v⁺) [N]: the residual where the slip, and so the traction, is zero (v⁺ = v_g)."""
+        bounded, _ = motor_torque(speed)
+        return mass_rate * (speed - crawler_speed) - bounded * inverse_radius
+
     def value_with(speed, inverse):
         """r(v⁺) given inverse = 1/max(|v⁺|, m), a reciprocal the caller may know (the bracket's kinks)."""
-        force, _, _ = traction(speed, inverse)
-        bounded, _ = motor_torque(speed)
-        return mass_rate * (speed - crawler_speed) - bounded * inverse_radius + force
+        return value_without_traction(speed) + traction(speed, inverse)[0]
 
     def value_and_slope(speed):
         """(r(v⁺), dr/dv⁺) of ``residual``, written out (above)."""
@@ -485,6 +488,10 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         low, high = crawler_speed - reach_of_forces, crawler_speed + reach_of_forces
         # The motor lines' kinks (where the back-EMF line meets the commanded or the current-limited torque) bend
         # the residual convex; the bracket is narrowed at them first, so that Newton starts in a kink-free piece.
+        def narrowed(kink, value, low, high):
+            # the residual is increasing: r(kink) <= 0 puts the root above the kink, r(kink) >= 0 below it
+            return jnp.where((value <= 0) & (kink > low), kink, low), jnp.where((value >= 0) & (kink < high), kink, high)
+
         effective = jnp.clip(torque, -params.torque_limit, params.torque_limit)
         beyond = params.no_load_speed * (1.0 + params.torque_limit / params.stall_torque)
         for kink in (
@@ -493,9 +500,7 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
             beyond,
             -beyond,
         ):
-            value, _ = value_and_slope(kink)
-            low = jnp.where((value <= 0) & (kink > low), kink, low)
-            high = jnp.where((value >= 0) & (kink < high), kink, high)
+            low, high = narrowed(kink, value_and_slope(kink)[0], low, high)
         # Start Newton on the side from which it converges monotonically. λ(v⁺) is non-decreasing, concave for
         # v⁺ ≥ v_g and convex for v⁺ ≤ v_g (its kinks, |v⁺| = m and the clip at v⁺ = v_g ± m with
         # m = max(|v_g|, ε), all bend that way), and f is concave for λ ≥ 0 and odd, so the residual is concave
@@ -517,16 +522,12 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
             (ground_speed - reach, jnp.where(ahead, inverse_reach, inverse_far)),
             (ground_speed + reach, jnp.where(ahead, inverse_far, inverse_reach)),
         ):
-            value = value_with(kink, inverse)
-            low = jnp.where((value <= 0) & (kink > low), kink, low)
-            high = jnp.where((value >= 0) & (kink < high), kink, high)
-        kink = ground_speed
-        value = mass_rate * (kink - crawler_speed) - motor_torque(kink)[0] * inverse_radius
-        low = jnp.where((value <= 0) & (kink > low), kink, low)
-        high = jnp.where((value >= 0) & (kink < high), kink, high)
+            low, high = narrowed(kink, value_with(kink, inverse), low, high)
+        value_at_ground = value_without_traction(ground_speed)
+        low, high = narrowed(ground_speed, value_at_ground, low, high)
         band = 2.0 * (jnp.abs(crawler_speed) + reach_of_forces)
-        # ``value`` is r(v_g) here (last point): the root lies on the concave side when it is <= 0.
-        return jnp.where(value <= 0, low, high), low, high, band
+        # The root lies on the concave side (above v_g) when r(v_g) <= 0.
+        return jnp.where(value_at_ground <= 0, low, high), low, high, band
 
     return _CrawlerProblem(residual, value_and_slope, bracket)
 
