@@ -1092,7 +1092,8 @@ def controller_step(c: ControllerConstants, s: VFCState, m: Measurement, time):
     lateral_state, steer_correction = adrc_step(c.lateral_force, s.lateral_force, c.lateral_force_reference,
                                                 m.lateral_force)
     pdw_speed = c.speed_feedforward * feedforward[2] + speed_correction
-    steer = c.steer_feedforward * feedforward_steer + steer_correction
+    travel_direction = np.where(c.command.speed >= 0, 1.0, -1.0)  # ``pdw.vfc_step``'s σ
+    steer = c.steer_feedforward * feedforward_steer + travel_direction * steer_correction
     use_vfc = c.use_vfc > 0.5
     batch = m.drawbar_pull.shape[0]
     wheel_speed = np.stack([np.broadcast_to(feedforward[0], (batch,)), np.broadcast_to(feedforward[1], (batch,)),

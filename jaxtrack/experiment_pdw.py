@@ -38,8 +38,10 @@ named ``*_whole_run``; forces in N, torques in N m, speeds in m/s, rates in rad/
   transients included). ``f_in_measured``, ``T_in_measured``: eq. (4) from the force sensor's readings (noise
   included), as the paper computes it; with 0.5 N sensor noise their floor is ≈ 0.4 N and ≈ 0.16 N m.
 * ``drawbar_pull``, ``lateral_force``: {"max", "mean"} of the PDW's |F_DP| and |F_L| (true).
-* ``slip``: mean slip ratio s = (rω − V)/(rω) of the two front wheels (eq. 19 per wheel, v_d = rω their commanded
-  rim speed); ``body_slip``: eq. (19) with the body, (v_d − v_r)/v_d, v_d the mean commanded body speed and v_r
+* ``slip``: mean slip ratio of the two front wheels as the plant computes it (:mod:`jaxtrack.plants.rover`):
+  s = (rω − V)/max(|rω|, |V|, ε) with the wheels' actual ω and their centres' speed V along the travel, i.e. the
+  driving form (rω − V)/(rω) of eq. (19) while rω ≥ V and the skidding form rω/V − 1 when the wheel is pushed (a
+  steep descent); ``body_slip``: eq. (19) with the body, (v_d − v_r)/v_d, v_d the mean commanded body speed and v_r
   the mean forward speed of the body (the paper's measured v_r); ``mean_speed``: v_r.
 * ``angular_velocity_error``: RMS of the body yaw rate minus the commanded ω_b (Task 3's e_ω; on straight tasks the
   yaw drift); ``yaw_rate_mean``: the mean yaw rate.

@@ -36,7 +36,10 @@ TASKS = {
     "task2": ("pdw_task2.toml", ()),
     "task3": ("pdw_task3.toml", ()),
     "task3_downhill": ("pdw_task3.toml", ("terrain.slope_deg=-5",)),
+    # Not in the paper: Task 1 driven backwards from rest (the PDW's castor then leads; pdw module docstring).
+    "task1_reverse": ("pdw_task1.toml", ("reference.speed=-0.055", "initial.speed=0", "reference.ramp_time=1")),
 }
+PAPER_TASKS = ("task1", "task2", "task3", "task3_downhill")
 SECOND_SOIL = "ishigami_regolith"
 HORIZON = 16.0  # [s]
 
@@ -48,7 +51,7 @@ def _main(capsys, *argv):
 
 
 def merged_config() -> config.Config:
-    """The four task configs on their own soil and on SECOND_SOIL, as one config of 16 variants named
+    """The TASKS configs on their own soil and on SECOND_SOIL, as one config of 4 variants per task named
     TASK_SOIL_METHOD (each resolved from its bundled TOML; the shared experiment section has HORIZON)."""
     variants, base = {}, None
     for task, (name, extra) in TASKS.items():
@@ -73,14 +76,21 @@ def tasks(tmp_path_factory):
     return document, out
 
 
-def _pairs(document):
+def _task_of(label: str) -> str:
+    """The TASKS key of a TASK_SOIL label (the longest key that prefixes it: task3_downhill, not task3)."""
+    return max((task for task in TASKS if label.startswith(f"{task}_")), key=len)
+
+
+def _pairs(document, tasks=PAPER_TASKS):
     for name, pair in document["reductions"].items():
-        yield name[: -len("_vfc")], document["runs"][pair["ikc"]], document["runs"][name], pair
+        label = name[: -len("_vfc")]
+        if _task_of(label) in tasks:
+            yield label, document["runs"][pair["ikc"]], document["runs"][name], pair
 
 
 def test_every_task_and_soil_runs_without_divergence(tasks):
     document, _ = tasks
-    assert len(document["runs"]) == 16 and len(document["reductions"]) == 8
+    assert len(document["runs"]) == 4 * len(TASKS) and len(document["reductions"]) == 2 * len(TASKS)
     for metrics in document["runs"].values():
         assert metrics["diverged"] is False
         assert set(metrics) == {*experiment_pdw.METRICS, "diverged"}
@@ -105,6 +115,27 @@ def test_vfc_reduces_internal_force_70_and_torque_80_percent_on_every_task(tasks
     headline = document["reductions"]["task1_hit_lss1_vfc"]
     assert document["reduction_f_in"] == document["reductions"][next(iter(document["reductions"]))]["f_in"]
     assert document["reduction_f_in"] == headline["f_in"] and document["reduction_T_in"] == headline["T_in"]
+
+
+def test_vfc_driving_backwards_steers_towards_zero_lateral_force(tasks):
+    """Not a paper claim: Task 1 in reverse from rest (1 s ramp to −55 mm/s). Backwards F_L falls with δ, and VFC's
+    lateral loop applies its correction with the travel direction's sign (pdw module docstring); without it the
+    loop is positive feedback and δ runs to its limit (measured before: δ 0.06 → 0.68 rad and |F_L| 1.5 → 13.5 N
+    over 6 s on HIT-LSS1, f_in 4.7× IKC's). Measured at HORIZON, mean |f_in|, |T_in|, |F_L| IKC → VFC: hit_lss1
+    0.685 → 0.103 N (85.0 %), 0.652 → 0.062 N m (90.5 %), 1.68 → 0.16 N; ishigami_regolith 0.818 → 0.115 N
+    (85.9 %), 1.136 → 0.713 N m (37.2 %), 2.91 → 1.80 N. The leading castor puts a right-half-plane zero at V/l₁
+    (1.8 rad/s at 55 mm/s) into the lateral loop; on ishigami_regolith the forward-tuned gains leave a lightly
+    damped 0.2 Hz oscillation there (its amplitude 3.7 N in 4–10 s, 1.7 N in 30–40 s of a 40 s run)."""
+    document = tasks[0]
+    for label, ikc, vfc, pair in _pairs(document, ("task1_reverse",)):
+        assert ikc["diverged"] is False and vfc["diverged"] is False
+        assert vfc["mean_speed"] < -0.045 and ikc["mean_speed"] < -0.045, label
+        assert pair["f_in"] >= 70.0, (label, pair)
+        assert vfc["lateral_force"]["mean"] < 0.7 * ikc["lateral_force"]["mean"], label
+        if label.endswith("hit_lss1"):
+            assert pair["T_in"] >= 80.0, (label, pair)
+        else:
+            assert pair["T_in"] > 20.0, (label, pair)
 
 
 def test_on_the_slope_vfc_adds_no_push_so_the_front_wheels_slip_more(tasks):
@@ -308,3 +339,26 @@ def test_switched_controller_is_either_plain_controller():
                 np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(Exception, match="controller.method"):
         pdw_switch.make_params("pid", params)
+
+
+def test_inverse_kinematics_has_finite_derivatives_at_rest_and_exact_ones_elsewhere():
+    """At v_b = ω_b = 0 (the first tick of a ramp) √(v_b² + (ω_b L)²) and arctan2(0, 0) have no derivative; the
+    guarded forms give dω₃/dv_b = 1/r (the straight drive's ω₃ = v_b/r) and dδ = 0 there, and elsewhere the
+    derivatives of eqs. (1) and (3) themselves (float64 central differences, relative 1e-8)."""
+    params = pdw.ikc_default_params(jnp.float64)
+    r = params.wheel_radius
+
+    def outputs(x):
+        wheel_speed, steer = pdw.inverse_kinematics(params, x[0], x[1])
+        return jnp.concatenate([wheel_speed, steer[None]])
+
+    at_rest = np.asarray(jax.jacfwd(outputs)(jnp.zeros(2)))
+    assert np.all(np.isfinite(at_rest)) and np.all(np.isfinite(np.asarray(jax.jacrev(outputs)(jnp.zeros(2)))))
+    assert at_rest[2, 0] == pytest.approx(1.0 / float(r)) and at_rest[3].tolist() == [0.0, 0.0]
+    for point in ([0.05, 0.2], [-0.05, 0.1], [0.04, 0.0], [0.01, -0.3]):  # (v_b = 0 with ω_b ≠ 0 is a jump)
+        x = np.asarray(point)
+        jacobian = np.asarray(jax.jacfwd(outputs)(jnp.asarray(x)))
+        step = 1e-6
+        central = np.stack([(np.asarray(outputs(jnp.asarray(x + step * e))) - np.asarray(outputs(jnp.asarray(x - step * e))))
+                            / (2 * step) for e in np.eye(2)], axis=1)
+        np.testing.assert_allclose(jacobian, central, rtol=1e-8, atol=1e-8 * np.max(np.abs(central)))

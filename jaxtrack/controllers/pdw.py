@@ -26,13 +26,18 @@ F_DP and F_L of the PDW force sensor to their references (0: the wheel follows t
 it):
 
     ω₃,c = k_v ω₃,IKC + u_DP,   u_DP = ADRC_DP(F_DP,ref, F_DP)        (drawbar pull → PDW wheel speed)
-    δ_c  = k_δ δ_IKC + u_L,     u_L = ADRC_L(F_L,ref, F_L)            (lateral force → steering angle)
+    δ_c  = k_δ δ_IKC + σ u_L,   u_L = ADRC_L(F_L,ref, F_L)            (lateral force → steering angle)
 
 k_v = ``speed_feedforward`` and k_δ = ``steer_feedforward`` weight the IKC values as feedforward (1 by default; the
 paper does not say whether its ADRC outputs are the whole command or a correction: with 0 the loops make the whole
 command, which works too but starts slower). Both loops see the feedforward as part of the total disturbance.
 Signs: F_DP rises with the PDW wheel speed (more slip), and F_L rises with δ (a wheel turned left of its travel
-slides to its right, and the soil pushes it left), so both input gains b0 are positive.
+slides to its right, and the soil pushes it left), so both input gains b0 are positive. The second holds for
+forward travel: running backwards (``speed`` < 0) the same steering angle turns the wheel the other way relative to
+its travel, and F_L *falls* with δ (measured on the plant's contact model, HIT-LSS1 at 38.7 N: δ = ±0.05 rad gives
+F_L = ±2.94 N forwards, ∓2.94 N backwards). The lateral loop's correction is therefore applied as σ u_L with
+σ = sign(``speed``) (+1 at 0), the commanded cruise's direction, so that the ADRC always sees the positive input
+gain it models; without σ the loop is positive feedback in reverse and δ runs away to its limit.
 
 Default ADRC configuration (:func:`vfc_default_params`), chosen for this plant and **not** the paper's set: the
 paper's ESO gains are locally unstable at h = 0.01 s (spectral radius 1.85, see :mod:`jaxtrack.controllers.adrc`)
@@ -306,10 +311,16 @@ def inverse_kinematics(params: IKCParams, speed, yaw_rate):
     r, d, length = params.wheel_radius, params.half_track, params.wheelbase
     left = (speed - yaw_rate * d) / r
     right = (speed + yaw_rate * d) / r
-    pdw = jnp.where(speed >= 0, 1.0, -1.0) * jnp.sqrt(speed**2 + (yaw_rate * length) ** 2) / r  # eq. (1)
+    # At rest (v_b = ω_b = 0, the ramp's first tick) √· and arctan2 have no derivative; the guarded forms give the
+    # same values with finite ones there: dω₃/dv_b = 1/r (that of the straight drive, ω₃ = v_b/r) and dδ = 0.
+    squared = speed**2 + (yaw_rate * length) ** 2
+    at_rest = squared == 0
+    magnitude = jnp.where(at_rest, speed, jnp.where(speed >= 0, 1.0, -1.0) * jnp.sqrt(jnp.where(at_rest, 1.0, squared)))
+    pdw = magnitude / r  # eq. (1)
     numerator, denominator = length * (right - left), d * (right + left)  # eq. (3), clockwise φ
     side = jnp.where(denominator >= 0, 1.0, -1.0)
-    steer = -jnp.arctan2(side * numerator, side * denominator)
+    degenerate = (numerator == 0) & (denominator == 0)
+    steer = -jnp.arctan2(jnp.where(degenerate, 0.0, side * numerator), jnp.where(degenerate, 1.0, side * denominator))
     return jnp.stack([left, right, pdw]), steer
 
 
@@ -357,7 +368,8 @@ def vfc_step(params: VFCParams, state: VFCState, measurement, time, gradients: T
         gradients,
     )
     pdw_speed = params.speed_feedforward * feedforward[2] + speed_correction
-    steer = params.steer_feedforward * feedforward_steer + steer_correction
+    travel_direction = jnp.where(params.command.speed >= 0, 1.0, -1.0)  # σ: F_L falls with δ in reverse
+    steer = params.steer_feedforward * feedforward_steer + travel_direction * steer_correction
     wheel_speed = jnp.stack([feedforward[0], feedforward[1], pdw_speed])
     info = _info(params.command, reference, measurement, wheel_speed, steer, feedforward[2], feedforward_steer)
     return VFCState(dp_state, lateral_state), RoverControl(wheel_speed, steer), info
