@@ -72,6 +72,11 @@ class Field:
         return f"[{self.low:g}, {self.high:g}]{unit}"
 
 
+# The position controller's velocity fusion (:func:`jaxtrack.controllers.position.fuse_velocity`) has the
+# characteristic polynomial z² − (2 − 2x − x²) z + (1 − 2x), x = g_v T: stable (Jury) for 0 < x < 2(√2 − 1).
+FUSION_STABILITY_LIMIT = 2.0 * (2.0**0.5 - 1.0)
+
+
 def _f(default, unit, low, high, help=""):
     return Field("float", default, unit, low, high, None, help)
 
@@ -280,12 +285,14 @@ KIND_SCHEMAS["position"] = {
         "vtvc_speed_floor": _f(0.02, "m/s", 1e-6, 10.0, "regularisation of 1/v_x in eq. 30"),
         "turning_rate_floor": _f(0.3, "rad/s", 1e-6, 10.0, "regularisation of 1/phi_dot in eqs. 16-17"),
         "velocity_fusion_cutoff": _f(20.0, "rad/s", 1e-3, 1e5, "g_v of the TVNN-accelerometer complementary filter "
-                                     "(not in the paper; large = raw TVNN)"),
+                                     "(not in the paper; 1/(2 T) = raw TVNN; stable only below 2(sqrt 2 - 1)/T, "
+                                     "276 rad/s at T = 3 ms)"),
         "traction_limit": _f(10.0, "N", 1e-3, 1e5, "largest driving force per crawler asked of the ground "
                              "(not in the paper; large = torque limit only)"),
         "wob_compensation": _bool(True, "feed back the WOB's translational disturbance (eq. 34)"),
         "wob_yaw_compensation": _bool(False, "also compensate the WOB's yaw disturbance (not in the paper)"),
-        "dob_compensation": _bool(False, "add the motor DOB estimate to the motor torque"),
+        "dob_compensation": _bool(False, "add the motor DOB estimate to the motor torque (off: with this force loop "
+                                   "it is positive feedback, controllers/position.py step 12)"),
         "distribution": _choice("itc", ("itc", "matrix_d"), "driving-force distribution"),
         "observer_method": _choice("tustin", ("tustin", "backward_euler", "zoh"), "discretisation of DOB/DFOB/WOB"),
         "velocity_source": _choice("tvnn", ("tvnn", "encoder"), "translational velocity estimate"),
@@ -521,11 +528,21 @@ def resolve(data: dict, overrides: list[str] | tuple[str, ...] = (), source: str
             except ConfigError as error:
                 raise ConfigError(f"variants.{name}: {error}") from None
         variants[name] = resolved
-    for name, resolved in variants.items():
+    for name, resolved in {"base": base, **variants}.items():
         ref = resolved.get("reference")
         if ref is not None and ref["turn_end"] < ref["turn_start"]:
             where = "reference.turn_end" if name == "base" else f"variants.{name}.reference.turn_end"
             raise ConfigError(f"{where} = {ref['turn_end']!r}: must be >= reference.turn_start ({ref['turn_start']!r})")
+        cutoff = resolved.get("controller", {}).get("velocity_fusion_cutoff")
+        if cutoff is not None:
+            period = resolved["experiment"]["control_period"]
+            stable_below = FUSION_STABILITY_LIMIT / period
+            if not cutoff < stable_below:
+                where = "controller" if name == "base" else f"variants.{name}.controller"
+                raise ConfigError(
+                    f"{where}.velocity_fusion_cutoff = {cutoff!r}: the discrete fusion filter is unstable for g_v T >= "
+                    f"2(sqrt 2 - 1); allowed range [1e-3, {stable_below:.6g}) rad/s at experiment.control_period = "
+                    f"{period!r} s")
     return Config(base, variants, source)
 
 

@@ -289,6 +289,43 @@ def diverged(plant_states) -> np.ndarray:
     return ~finite | runaway
 
 
+def json_safe(value):
+    """``value`` (nested dicts, lists, numbers) with every non-finite float replaced by ``None``: a metric that is
+    undefined for a rollout (NaN, e.g. a correlation of a constant signal) is ``null`` in JSON, which has no NaN."""
+    if isinstance(value, dict):
+        return {key: json_safe(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(item) for item in value]
+    if isinstance(value, (float, np.floating)) and not np.isfinite(value):
+        return None
+    return value
+
+
+def metrics_json(document: dict) -> str:
+    """The text of a ``metrics.json`` (``jaxtrack run``, ``jaxtrack replay``): :func:`json_safe`, strict JSON."""
+    return json.dumps(json_safe(document), indent=2, allow_nan=False) + "\n"
+
+
+def records_diverged(records, variants: list[dict]) -> np.ndarray:
+    """(V,) bool for the V rollouts of ``records`` (engine records with a leading rollout axis), ``variants`` their
+    resolved configs (one per rollout, same order): the vehicle kind's state test (:func:`diverged` for the tracked
+    vehicle, :func:`jaxtrack.experiment_pdw.diverged` for the rover), or a non-finite control command anywhere in
+    the rollout. The second catches a controller or observer that blows up while the plant stays finite: the
+    tracked plant's crawler Newton solve brackets the root between finite speeds, so a NaN torque leaves every
+    comparison false and it returns a finite (meaningless) speed; the motor limits keep the speeds far below any
+    runaway limit. ``jaxtrack run`` and ``jaxtrack sweep`` (and so ``replay``) flag rollouts with this function."""
+    if variants and variants[0]["controller"]["kind"] == "pdw":
+        from jaxtrack import experiment_pdw
+
+        flags = np.asarray(experiment_pdw.diverged(records, variants))
+    else:
+        flags = np.asarray(diverged(records.plant))
+    for leaf in jax.tree.leaves(records.control):
+        values = np.asarray(leaf)
+        flags = flags | ~np.all(np.isfinite(values.reshape(values.shape[0], -1)), axis=-1)
+    return flags
+
+
 def _odometry(records, index: int, tread: float, dt: float):
     """Encoder dead reckoning (no slip assumed) of variant ``index``: (N, 3) [m, m, rad]."""
     speed = np.asarray(records.info.measured_speed[index], np.float64)
@@ -436,10 +473,7 @@ def run(cfg: config_lib.Config, out_dir: str | Path, *, figures: bool | None = N
     kind = cfg.base["controller"]["kind"]
     if kind == "pdw":
         from jaxtrack import experiment_pdw
-
-        flags = experiment_pdw.diverged(records, [cfg.variants[name] for name in names])
-    else:
-        flags = diverged(records.plant)
+    flags = records_diverged(records, [cfg.variants[name] for name in names])
     runs = {name: variant_metrics(records, i, cfg.variants[name], bool(flags[i])) for i, name in enumerate(names)}
     comparison = experiment_pdw.reductions(runs, cfg.variants) if kind == "pdw" else {}
     document = {
@@ -450,7 +484,8 @@ def run(cfg: config_lib.Config, out_dir: str | Path, *, figures: bool | None = N
         **comparison,
         "runs": runs,
     }
-    (out / "metrics.json").write_text(json.dumps(document, indent=2) + "\n")
+    document = json_safe(document)
+    (out / "metrics.json").write_text(metrics_json(document))
     (out / "config.toml").write_text(config_lib.to_toml(cfg.as_dict()))
     arrays = {"time": np.asarray(records.time[0]), "variants": np.asarray(names)}
     for i, name in enumerate(names):
@@ -484,7 +519,8 @@ def run(cfg: config_lib.Config, out_dir: str | Path, *, figures: bool | None = N
             plotting.crawler_velocity_figures(arrays, names, out)
     for name in names:
         if runs[name]["diverged"]:
-            log(f"warning: variant {name!r} diverged (non-finite or runaway state); its metrics are null")
+            log(f"warning: variant {name!r} diverged (non-finite or runaway state, or a non-finite command); its "
+                "metrics are null")
         elif (runs[name].get("unconverged_substeps") or 0.0) > 0.0:
             log(f"warning: variant {name!r}: {100.0 * runs[name]['unconverged_substeps']:.2g} % of the plant sub-steps "
                 "did not converge (their states are the Newton solve's best points; metrics carry that error)")

@@ -30,6 +30,7 @@ def _main(capsys, *argv):
         ("controller.distribution=weights", "controller.distribution"),
         ("terrain.surface=ice", "terrain.surface"),
         ("controller.tvnn_checkpoint=/nonexistent/tvnn", "controller.tvnn_checkpoint"),
+        ("controller.velocity_fusion_cutoff=300", "controller.velocity_fusion_cutoff"),  # unstable at T = 3 ms
     ],
 )
 def test_bad_position_input_is_one_line_error(tmp_path, capsys, override, named):
@@ -131,3 +132,49 @@ def test_traction_budget_scales_the_force_reference_keeping_its_direction():
     np.testing.assert_allclose(
         np.asarray(limited_state.previous_accel_ref), scale * np.asarray(free_state.previous_accel_ref), rtol=1e-12
     )
+
+
+def test_velocity_fusion_stability_limit_is_where_the_filter_loses_stability():
+    """The config's bound on g_v (config.FUSION_STABILITY_LIMIT / T) against the spectral radius of the filter's own
+    update (jaxtrack.controllers.position.fuse_velocity, its Jacobian in (v̂, b̂) in float64): below 1 just inside
+    the bound, above 1 just outside; and at g_v T = 1/2 the filter returns the raw source velocity."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxtrack import config
+    from jaxtrack.controllers import position
+
+    period = 0.003
+
+    def radius(cutoff):
+        def update(state):
+            return jnp.stack(position.fuse_velocity(state[0], state[1], 0.3, 0.1, cutoff, period))
+
+        jacobian = np.asarray(jax.jacfwd(update)(jnp.zeros(2, jnp.float64)))  # float64: tests/conftest.py
+        return np.max(np.abs(np.linalg.eigvals(jacobian)))
+
+    limit = config.FUSION_STABILITY_LIMIT / period
+    assert radius(0.999 * limit) < 1.0 < radius(1.001 * limit)
+    assert radius(20.0) < 1.0  # the default
+    velocity, _ = position.fuse_velocity(1.0, 0.05, 0.3, 0.1, 0.5 / period, period)
+    assert abs(float(velocity) - 0.3) < 1e-6
+
+
+def test_a_controller_blow_up_with_finite_plant_states_is_flagged_diverged():
+    """experiment.records_diverged flags a rollout whose commands turn non-finite even when the plant's states stay
+    finite (the tracked plant's bracketed Newton solve returns finite speeds for a NaN torque), and only that one."""
+    from jaxtrack import engine, experiment
+    from jaxtrack.plants import tracked
+
+    steps = 5
+    plant = tracked.TrackedState(
+        pose=np.zeros((2, steps, 3)), body_velocity=np.zeros((2, steps, 3)), crawler_speed=np.zeros((2, steps, 2)),
+        sprocket_angle=np.zeros((2, steps, 2)),
+    )
+    torque = np.zeros((2, steps, 2))
+    torque[1, 3, 0] = np.nan
+    records = engine.Record(time=np.zeros((2, steps)), plant=plant, measurement=None, control=torque, output=None,
+                            info=None)
+    variant = {"controller": {"kind": "position"}}
+    assert experiment.diverged(plant).tolist() == [False, False]
+    assert experiment.records_diverged(records, [variant, variant]).tolist() == [False, True]

@@ -6,8 +6,10 @@ Proposed distribution from the instantaneous turning centre (ITC). The ITC in ve
 regularised as φ̇/(φ̇² + ε²) (y_ic → 0 when not turning). Eq. (17) is singular at φ̇ = 0, and the regularised
 gain from the slip speed v_x − (v_r + v_l)/2 to y_ic peaks at 1/(2ε): with ε = 0.05 rad/s a 1 cm/s slip speed
 moves y_ic by 0.1 m (0.4 W) on gyro noise alone in straight driving, and the forward force jumps between the
-crawlers; the controller default ε = 0.3 rad/s (``turning_rate_floor``) keeps the weights still there and leaves
-turns above ~0.5 rad/s nearly untouched. The forces of eq. (20) without its second, disturbance
+crawlers; the controller default ε = 0.3 rad/s (``turning_rate_floor``) keeps the weights still there. It also
+scales y_ic in a turn by φ̇²/(φ̇² + ε²): 0.52 at the π/10 rad/s of the bundled turning and circle experiments, 0.74
+at 0.5 rad/s, 0.92 at 1 rad/s, so at those rates the distribution acts on about half the measured slip (a
+trade-off against the straight-line chatter; smaller ε moves the weights further). The forces of eq. (20) without its second, disturbance
 term (which the paper leaves to the WOB) are
 
     F_r = w_r v̇ + (J_v/W) φ̈,   F_l = w_l v̇ − (J_v/W) φ̈,

@@ -19,7 +19,9 @@ Evaluation order of one tick k (measurement y_k; every one-sample delay is named
    70 Hz limit cycle with ±13 N forces once v_x > 0.2 m/s on firm sand, noise-free). The accelerometer carries the
    fast part of v̇_x (the true body acceleration) and the TVNN the slow part; the bias state keeps a 0.02 m/s²
    accelerometer bias from becoming a b_a/g_v velocity offset (4 % of 0.17 m/s at g_v = 3 rad/s without it).
-   acceleration) and the TVNN the slow part; g_v → ∞ recovers the raw TVNN;
+   The discrete filter's characteristic polynomial is z² − (2 − 2x − x²) z + (1 − 2x), x = g_v T: stable only for
+   x < 2(√2 − 1) ≈ 0.828 (g_v < 276 rad/s at T = 3 ms; the config refuses larger values), and x = 1/2 (g_v =
+   1/(2T), 166.7 rad/s) makes v̂_k = v^NN_k, the raw TVNN;
 4. heading Kalman filter on gyro and lateral accelerometer (:mod:`jaxtrack.observers.heading`) → φ̂, φ̇̂;
 5. estimated crawler velocities v̂_i = v̂_x ± (W/2) φ̇̂ (eq. 10) and DFOBs (eq. 11, cutoff g_DF) on
    F_mt,i = τ_{i,k−1}/R with nominal mass J_mn/R²;
@@ -45,6 +47,14 @@ Evaluation order of one tick k (measurement y_k; every one-sample delay is named
     (I_k = I_{k−1} + T e_k, used at tick k): with the DFOB's one-sample input delay the loop
     C(z) z⁻¹ Q(z) then has its largest closed-loop pole at |z| = 0.91 for Table 3's K_fp = 0.2, K_fi = 500, whereas
     the forward-Euler integral I_{k−1} gives |z| = 1.13, an unstable force loop (``tests/test_position.py``).
+    The motor DOB's estimate is *not* added to τ by default (``dob_compensation = 0``; Section IV-C says the DOB
+    compensates the crawler motors' disturbances, Fig. 5 does not show where): the force PI already outputs the
+    motor force against the ground, and with the small nominal inertia J_mn the estimate τ̂^dis is nearly the
+    previous tick's torque (the ground's reaction is almost all of the motor's load), so adding it closes a
+    unit-gain positive feedback on τ. Measured on ``experiments/circle.toml`` (loose sand, 2026-12-24): mean
+    positioning error 0.017 m without, 0.236 m with it (mean |slip| 0.17 → 0.37). Compensation belongs to a
+    design whose controller outputs a motor acceleration reference (τ = J_mn θ̈^ref + τ̂^dis), which the paper's
+    force loop does not have.
 
 Non-smooth points (for gradients): the VTVC saturation, the weight clipping, the traction budget, the force PI and
 torque saturations take the treatment of :attr:`PositionController.gradients` (points ``vtvc_limit``,
