@@ -42,12 +42,13 @@ subset, order, chunking or process count gives the same rollouts.
 How config values reach the loop (:class:`ParameterMap`): the variant is built with
 :func:`jaxtrack.experiment.build_variant` only a few times, never per rollout. For each combination of the choice
 parameters it is built at every numeric parameter's smallest sampled value (the base), then with one parameter at a
-time at its largest and at its middle value, and once with all of them at their largest. Leaves of (params, initial
+time at its largest and at its quarter, middle and three-quarter values, and once with all of them at their largest. Leaves of (params, initial
 state) that change are located; a leaf that equals the value itself at all probes is an *identity* leaf (set to the
 value cast to the leaf's dtype: bitwise what a direct build gives), any other changed leaf must be affine in the value
-(checked at the middle probe to 1e-5 relative; ``vehicle.mass`` also moves the default yaw inertia m(L²+W²)/12,
-an affine leaf) and is set as base + slope·(value − smallest) in float64, then cast (within a few ulps of a direct
-build). The joint probe checks that the parameters add. A parameter that changes the static loop, the number of
+(checked at the quarter, middle and three-quarter points of [smallest, largest], to 1e-5 relative: the middle alone
+passes a leaf odd about it; ``vehicle.mass`` also moves the default yaw inertia m(L²+W²)/12, an affine leaf) and is
+set as base + slope·(value − smallest) in float64, then cast (within a few ulps of a direct build). The joint
+probe checks that the parameters add. A parameter that changes the static loop, the number of
 steps or the leaves' structure, or a leaf non-affinely, is refused naming it. The loop is compiled once.
 
 Reproducibility: every rollout is computed by the same single-device executable, which runs ``batch`` rollouts, in
@@ -74,26 +75,37 @@ products to entries (float64 states equal to 2e-16): 91 % of the rows bitwise un
 Several processes or hosts: start the same command once per process with ``--coordinator HOST:PORT --num-processes N
 --process-id I`` (``jax.distributed.initialize``; process 0 is the coordinator). Process I runs the chunks c with
 ``c % N == I`` on its local devices and writes their files; process 0 then waits for every chunk file and merges them.
-``--out`` must be a directory all processes see (a shared file system across hosts). On one machine::
+``--out`` must be a directory all processes see (a shared file system across hosts). The wait is bounded: a process
+that stops with a one-line error tells the others (``jax.distributed``'s key-value store), which stop after their
+current block with an error naming it, and process 0 gives up after ``--merge-timeout`` seconds (default
+:data:`MERGE_TIMEOUT_S`, 300) in which no chunk file appeared and no other process finished a block, naming the
+missing chunks and their processes; every process then exits with code 2 (one that failed while the others ran
+reaches the shutdown barrier with them; process 0 giving up on a dead process exits without it). On one machine::
 
     JAXTRACK_HOST_DEVICES=1 jaxtrack sweep experiments/sweep_circle.toml --out runs/sweep \\
         --coordinator localhost:7531 --num-processes 2 --process-id 0 &
     JAXTRACK_HOST_DEVICES=1 jaxtrack sweep experiments/sweep_circle.toml --out runs/sweep \\
         --coordinator localhost:7531 --num-processes 2 --process-id 1
 
-Outputs in ``--out``: ``sweep.toml`` (the resolved sweep config with its sha256 and the experiment's),
+Outputs in ``--out``: ``sweep.toml`` (the resolved sweep config with its sha256, the experiment's, the content sha256
+of every file the experiment loads, e.g. its TVNN checkpoints, and the jaxtrack and jax versions),
 ``experiment.toml`` (the resolved experiment config), ``chunks/chunk_NNNNN.npz`` (per-chunk columns),
 ``table.npz`` and ``table.csv`` (one row per rollout: index, each sampled parameter, each metric, diverged),
 ``summary.json`` = ``{VARIANT: {"failure_rate", "rollouts", "diverged", "metrics": {METRIC: {"mean", "std", "q05",
 "q50", "q95", "count"}}}}`` over the non-diverged rollouts (diverged ones are counted in failure_rate and appear in the
 table with NaN metrics; ``count`` is the number of finite values), and figures (:mod:`jaxtrack.sweep_plots`).
-``--resume`` skips chunks already written by the same sweep (same sha256) and refuses a different config, naming
-the keys that differ.
+``--resume`` skips chunks already written by the same sweep (same sha256) and refuses a different one, naming what
+differs: a sweep key, the experiment config, the content of a loaded file (a retrained TVNN) or a version; a sweep
+directory written before the sha256 covered the loaded files and the jax version is refused too. A chunk file
+that cannot be read (truncated, corrupted) is computed again, with a one-line note. ``replay`` refuses changed
+loaded files as it does a changed experiment config, and notes other versions.
 
 Metrics are :func:`jaxtrack.experiment.variant_metrics` of each rollout's record with that rollout's resolved config
 (what ``jaxtrack run`` computes), on the host, one block at a time, while the next chunk already runs: at most two
-chunks' trajectories are in memory (``chunk_size`` bounds it). Diverged: :func:`jaxtrack.experiment.diverged`
-(non-finite or runaway states).
+chunks' trajectories are in memory (``chunk_size`` bounds it). Diverged: :func:`jaxtrack.experiment.records_diverged`
+with each rollout's resolved config, as ``jaxtrack run`` flags a variant: the vehicle kind's limits (the rover's
+follow its reference, :func:`jaxtrack.experiment_pdw.diverged`) or a non-finite control command. ``replay``'s
+metrics.json is strict JSON (an undefined metric is null, :func:`jaxtrack.experiment.metrics_json`).
 """
 
 from __future__ import annotations
@@ -108,7 +120,6 @@ import math
 import os
 import sys
 import time
-import tomllib
 import warnings
 import zlib
 from concurrent.futures import ThreadPoolExecutor
@@ -142,11 +153,17 @@ SWEEP_DEFAULTS: dict[str, Any] = {
 # Keys that do not change any result (left out of the sweep's sha256): where the experiment file lies (its content
 # is hashed) and whether figures are drawn.
 UNHASHED_KEYS = ("experiment", "figures")
+# Keys sweep.toml holds besides the config (the identity's other parts, :meth:`SweepConfig.identity`).
+STORED_KEYS = ("sha256", "experiment_sha256", "inputs", "jaxtrack_version", "jax_version")
 SAMPLE_STREAM = 2**32 - 1  # fold_in(key(seed), SAMPLE_STREAM) roots the sampled values, apart from rollout keys
 MAX_REDRAWS = 1000
 AFFINE_RTOL = 1e-5
 MAX_CHOICE_COMBINATIONS = 4096
 MERGE_POLL_S = 1.0
+# Process 0's wait for the other processes' chunk files ends with a one-line error after this many seconds without
+# progress (no new chunk file, no finished block reported by another process); ``--merge-timeout`` sets it.
+MERGE_TIMEOUT_S = 300.0
+AFFINE_PROBES = (0.25, 0.5, 0.75)  # interior points (fractions of [smallest, largest]) an affine leaf is checked at
 
 
 # ----------------------------------------------------------------------------------------------------------- config
@@ -165,14 +182,69 @@ class SweepConfig:
     def as_dict(self) -> dict:
         return {"sweep": copy.deepcopy(self.sweep), "parameters": copy.deepcopy(self.parameters)}
 
-    def identity(self, experiment_sha256: str) -> dict:
-        """Everything the results depend on: the config less :data:`UNHASHED_KEYS`, plus the experiment's sha256."""
+    def identity(self, experiment_sha256: str, inputs: dict[str, str], versions: dict[str, str]) -> dict:
+        """Everything the results depend on: the config less :data:`UNHASHED_KEYS`, the experiment's sha256, the
+        content sha256 of every file the experiment loads (``inputs``, :func:`input_hashes`: a retrained TVNN moves
+        every row) and the jaxtrack and jax versions (``versions``, :func:`build_versions`: bitwise identity holds
+        within one build only), so that ``--resume`` and the processes of one sweep never mix chunks computed from
+        other inputs."""
         sweep = {k: v for k, v in self.sweep.items() if k not in UNHASHED_KEYS}
-        return {"sweep": sweep, "parameters": self.parameters, "experiment_sha256": experiment_sha256}
+        return {"sweep": sweep, "parameters": self.parameters, "experiment_sha256": experiment_sha256,
+                "inputs": dict(inputs), **versions}
 
-    def sha256(self, experiment_sha256: str) -> str:
-        canonical = json.dumps(self.identity(experiment_sha256), sort_keys=True, separators=(",", ":"))
+    def sha256(self, experiment_sha256: str, inputs: dict[str, str], versions: dict[str, str]) -> str:
+        canonical = json.dumps(self.identity(experiment_sha256, inputs, versions), sort_keys=True,
+                               separators=(",", ":"))
         return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def build_versions() -> dict[str, str]:
+    """{"jaxtrack_version", "jax_version"} of this process: part of a sweep's identity."""
+    import jax
+
+    import jaxtrack
+
+    return {"jaxtrack_version": str(jaxtrack.__version__), "jax_version": str(jax.__version__)}
+
+
+def _directory_sha256(path: Path) -> str:
+    """sha256 of a file's content, or of a folder's files (their paths inside it and their contents, in sorted
+    order): names and contents only, never where the folder lies or its mtimes."""
+    if path.is_file():
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    digest = hashlib.sha256()
+    for file in sorted(p for p in path.rglob("*") if p.is_file()):
+        digest.update(file.relative_to(path).as_posix().encode() + b"\0")
+        digest.update(hashlib.sha256(file.read_bytes()).digest())
+    return digest.hexdigest()
+
+
+def input_files(resolved: dict, config_dir: Path) -> list[Path]:
+    """The files and folders :func:`jaxtrack.experiment.build_variant` reads for one resolved variant: the TVNN
+    checkpoint (``controller.tvnn_checkpoint``, found as :func:`jaxtrack.experiment.tvnn_checkpoint_path` finds it)
+    of the position controller; none for the other kinds (their loops are built from the config alone)."""
+    from jaxtrack import experiment
+
+    if resolved["controller"]["kind"] != "position":
+        return []
+    controller = resolved["controller"]
+    return [experiment.tvnn_checkpoint_path(controller["tvnn_checkpoint"], resolved["terrain"]["surface"],
+                                            config_dir).resolve()]
+
+
+def input_hashes(paths) -> dict[str, str]:
+    """{name: content sha256} of the loaded files and folders ``paths`` (:func:`input_files`); a name is the
+    folder's own name (``tvnn_loose_ground``), with a number added where two differ in location only."""
+    hashes: dict[str, str] = {}
+    for path in sorted(set(paths)):
+        name, number = path.name, 2
+        while name in hashes:
+            name, number = f"{path.name}~{number}", number + 1
+        try:
+            hashes[name] = _directory_sha256(path)
+        except OSError as error:
+            raise JaxtrackError(f"{path}: cannot read this input of the experiment ({error.strerror})") from None
+    return hashes
 
 
 def _is_int(value) -> bool:
@@ -290,7 +362,7 @@ def resolve(data: dict, overrides=(), source: str = "<dict>", base_dir: Path | N
     if not isinstance(data, dict):
         raise ConfigError("sweep config: expected a table of sections")
     data = copy.deepcopy(data)
-    for key in ("sha256", "experiment_sha256", "jaxtrack_version"):  # written into sweep.toml; not config
+    for key in STORED_KEYS:  # written into sweep.toml; not config
         data.pop(key, None)
     unknown = set(data) - {"sweep", "parameters"}
     if unknown:
@@ -345,15 +417,16 @@ def load(path, overrides=()) -> SweepConfig:
     return resolve(data, overrides, str(path), path.resolve().parent)
 
 
-def to_toml(cfg: SweepConfig, experiment_sha256: str) -> str:
-    """The resolved sweep config as TOML, headed by its sha256 (loadable again with :func:`load`)."""
-    import jaxtrack
-
+def to_toml(cfg: SweepConfig, experiment_sha256: str, inputs: dict[str, str], versions: dict[str, str]) -> str:
+    """The resolved sweep config as TOML, headed by its sha256 and the identity's other parts (the experiment's
+    sha256, the loaded files' content sha256, the versions); loadable again with :func:`load`."""
     lines = [
-        "# resolved sweep config (jaxtrack sweep); sha256 covers every key that changes results",
-        f"sha256 = {json.dumps(cfg.sha256(experiment_sha256))}",
+        "# resolved sweep config (jaxtrack sweep); sha256 covers every key that changes results, the content of the",
+        "# files the experiment loads (inputs) and the versions",
+        f"sha256 = {json.dumps(cfg.sha256(experiment_sha256, inputs, versions))}",
         f"experiment_sha256 = {json.dumps(experiment_sha256)}",
-        f"jaxtrack_version = {json.dumps(jaxtrack.__version__)}",
+        "inputs = {" + ", ".join(f"{json.dumps(k)} = {json.dumps(v)}" for k, v in inputs.items()) + "}",
+        *(f"{key} = {json.dumps(value)}" for key, value in versions.items()),
         "",
         "[sweep]",
     ]
@@ -579,24 +652,30 @@ class ParameterMap:
         if high == low:
             slopes[path].append({})
             return {}
-        middle = 0.5 * (low + high)
+        # Interior probes (:data:`AFFINE_PROBES`): the middle alone passes a leaf that is odd about it (sin over a
+        # symmetric range); three points catch a curvature at 1e-5 the middle misses.
+        points = [low + fraction * (high - low) for fraction in AFFINE_PROBES]
         at_high = checked_build({**chosen, **smallest, path: high}, path)
-        at_middle = checked_build({**chosen, **smallest, path: middle}, path)
+        at_points = [checked_build({**chosen, **smallest, path: point}, path) for point in points]
         kinds, slope_of = {}, {}
-        for j, (b, h, m) in enumerate(zip(base, at_high, at_middle)):
-            if np.array_equal(b, h) and np.array_equal(b, m):
+        for j, (b, h) in enumerate(zip(base, at_high)):
+            inner = [probe[j] for probe in at_points]
+            if np.array_equal(b, h) and all(np.array_equal(b, m) for m in inner):
                 continue
             if not np.issubdtype(b.dtype, np.floating):
                 raise ConfigError(f"parameters.{path}: changes the non-float leaf {self.names[j]}")
-            if all(np.array_equal(x, _cast(v, b)) for x, v in ((b, low), (h, high), (m, middle))):
+            if all(np.array_equal(x, _cast(v, b)) for x, v in ((b, low), (h, high), *zip(inner, points))):
                 kinds[j] = "identity"
                 slope_of[j] = np.ones(b.shape)
                 predicted[j] = _cast(high, b).astype(np.float64)
                 continue
             slope = (h.astype(np.float64) - b.astype(np.float64)) / (high - low)
-            if not self._close(b.astype(np.float64) + slope * (middle - low), m):
+            bad = [point for point, m in zip(points, inner)
+                   if not self._close(b.astype(np.float64) + slope * (point - low), m)]
+            if bad:
                 raise ConfigError(f"parameters.{path}: {self.names[j]} is not affine in the value over "
-                                  f"[{low:g}, {high:g}]; it cannot be swept without rebuilding the loop")
+                                  f"[{low:g}, {high:g}] (off by more than {AFFINE_RTOL:g} relative at {bad[0]:g}); "
+                                  "it cannot be swept without rebuilding the loop")
             kinds[j] = "affine"
             slope_of[j] = slope
             predicted[j] = predicted[j] + slope * (high - low)
@@ -688,7 +767,6 @@ class Sweep:
         self.chunk_size = cfg.sweep["chunk_size"]
         self.num_chunks = -(-self.rollouts // self.chunk_size)
         self.experiment_sha256 = self.experiment.sha256()
-        self.sha256 = cfg.sha256(self.experiment_sha256)
 
         self.values = sample(cfg, np.arange(self.rollouts))
         numeric, choices = {}, {}
@@ -705,6 +783,13 @@ class Sweep:
                 _resolved_with(self.experiment_source, variant, {name: value})
         self.map = ParameterMap(self._build, numeric, choices)
         self.loop, self.num_steps = self.map.reference.loop, self.map.reference.num_steps
+        # Every file a build of any choice combination reads (the numeric values pick no file) enters the identity.
+        loaded = [path for combination in self.map.combinations for path in input_files(
+            _resolved_with(self.experiment_source, variant, dict(zip(self.map.choices, combination)))
+            .variants[variant], self.config_dir)]
+        self.inputs = input_hashes(loaded)
+        self.versions = build_versions()
+        self.sha256 = cfg.sha256(self.experiment_sha256, self.inputs, self.versions)
         self.combination = self._combination_index(np.arange(self.rollouts))
         self._types = {path: type(self._resolved_at(path, value)) for path, value in
                        {p: self.values[p][0] for p in cfg.parameters}.items()}
@@ -850,7 +935,13 @@ class Sweep:
         from jaxtrack import experiment
 
         indices = np.asarray(indices, np.int64)
-        flags = np.asarray(experiment.diverged(records.plant))
+        resolved = {int(index): self.rollout_resolved(int(index)) for index in indices}
+        # One resolved config per lane for the vehicle kind's divergence test (the rover's limits follow each
+        # rollout's reference); a lane no rollout of ``indices`` occupies takes any of theirs (its flag is dropped).
+        by_lane = [resolved[int(indices[0])]] * self.batch
+        for index in indices:
+            by_lane[int(index % self.batch)] = resolved[int(index)]
+        flags = np.asarray(experiment.records_diverged(records, by_lane))
         columns = {"index": indices}
         for path in self.cfg.parameters:
             columns[path] = self.values[path][indices]
@@ -859,8 +950,7 @@ class Sweep:
             lane = int(index % self.batch)
             with warnings.catch_warnings():  # an undefined metric (e.g. an empty window) is NaN in the table
                 warnings.simplefilter("ignore", RuntimeWarning)
-                metrics = experiment.variant_metrics(records, lane, self.rollout_resolved(int(index)),
-                                                     bool(flags[lane]))
+                metrics = experiment.variant_metrics(records, lane, resolved[int(index)], bool(flags[lane]))
             metric_rows.append(_flatten_metrics(metrics))
         for name in self.metric_names:
             columns[name] = np.array([row.get(name, np.nan) for row in metric_rows], np.float64)
@@ -928,13 +1018,14 @@ def _save_npz(path: Path, columns: dict) -> None:
 
 
 def read_chunk(path: Path, sha256: str) -> dict | None:
-    """The columns of a chunk file, or None if it is missing; a chunk of another sweep raises."""
+    """The columns of a chunk file, or None if it is missing or unreadable (truncated or corrupted: a bad zip, a bad
+    CRC, a missing member; such a chunk is computed again like a missing one); a chunk of another sweep raises."""
     if not path.exists():
         return None
     try:
         with np.load(path, allow_pickle=False) as data:
             columns = {name: data[name] for name in data.files}
-    except (OSError, ValueError, EOFError):
+    except Exception:  # noqa: BLE001 - zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, KeyError, ...
         return None
     if str(columns.pop("sha256", "")) != sha256:
         raise JaxtrackError(f"{path}: written by a different sweep (sha256 differs); use a new --out")
@@ -1012,8 +1103,33 @@ def _write_csv(path: Path, table: dict) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+def read_stored(stored: Path) -> tuple[SweepConfig, str, dict | None, dict]:
+    """(config, experiment sha256, inputs, versions) of a sweep directory's ``sweep.toml``; a missing, malformed or
+    invalid file is a one-line error naming it. A sweep.toml written before the identity covered the loaded files
+    and the jax version has no ``inputs`` (None) / ``jax_version``: ``--resume`` then refuses it (its chunks cannot
+    be checked), ``replay`` notes it."""
+    data = config_lib.read_toml(stored, "sweep.toml")
+    try:
+        cfg = resolve(data, source=str(stored), base_dir=stored.parent)
+    except ConfigError as error:
+        raise ConfigError(f"{stored}: {error}") from None
+    inputs = data.get("inputs")
+    versions = {key: str(data.get(key, "(not recorded)")) for key in ("jaxtrack_version", "jax_version")}
+    return cfg, str(data.get("experiment_sha256", "")), inputs if isinstance(inputs, dict) else None, versions
+
+
+def _named(key: str) -> str:
+    """How a differing identity key is named in a one-line error."""
+    if key == "experiment_sha256":
+        return "the experiment config (its sha256)"
+    if key.startswith("inputs."):
+        return f"the content of {key[len('inputs.'):]} (a file the experiment loads)"
+    return key
+
+
 def _prepare_directory(out: Path, cfg: SweepConfig, sw: Sweep, resume: bool) -> None:
-    """Process 0: a fresh directory gets sweep.toml; an existing one must hold the same sweep (--resume)."""
+    """Process 0: a fresh directory gets sweep.toml; an existing one must hold the same sweep (--resume): the same
+    identity (:meth:`SweepConfig.identity`: config, experiment, loaded files' contents, versions)."""
     stored = out / "sweep.toml"
     if stored.exists() or any((out / "chunks").glob("chunk_*.npz")):
         if not resume:
@@ -1021,20 +1137,29 @@ def _prepare_directory(out: Path, cfg: SweepConfig, sw: Sweep, resume: bool) -> 
                                 "new directory")
         if not stored.exists():
             raise JaxtrackError(f"--resume: {stored} is missing; cannot check that the chunks belong to this sweep")
-        text = stored.read_text()
-        previous = resolve(tomllib.loads(text), source=str(stored), base_dir=out)
-        old_sha = tomllib.loads(text).get("experiment_sha256", "")
-        if previous.sha256(old_sha) != sw.sha256:
-            keys = differing_keys(previous.identity(old_sha), cfg.identity(sw.experiment_sha256))
-            named = ", ".join("the experiment config (its sha256)" if k == "experiment_sha256" else k for k in keys)
+        previous, old_sha, old_inputs, old_versions = read_stored(stored)
+        if old_inputs is None:  # written before the identity covered the loaded files: name them as differing
+            old_inputs = dict.fromkeys(sw.inputs, "(not recorded)")
+        if previous.sha256(old_sha, old_inputs, old_versions) != sw.sha256:
+            keys = differing_keys(previous.identity(old_sha, old_inputs, old_versions),
+                                  cfg.identity(sw.experiment_sha256, sw.inputs, sw.versions))
+            named = ", ".join(_named(k) for k in keys) or "its sha256"
             raise JaxtrackError(f"--resume: {str(out)!r} holds a different sweep (differs in {named}); use a new --out")
         return
-    stored.write_text(to_toml(cfg, sw.experiment_sha256))
+    _write_atomic(stored, to_toml(cfg, sw.experiment_sha256, sw.inputs, sw.versions))
     (out / "experiment.toml").write_text(config_lib.to_toml(sw.experiment.as_dict()))
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    temporary = path.with_name(path.name + f".{os.getpid()}.tmp")
+    temporary.write_text(text)
+    os.replace(temporary, path)  # the other processes poll sweep.toml: never a half-written one
 
 
 ANNOUNCEMENT_KEY = "jaxtrack_sweep/directory"
 ANNOUNCEMENT_TIMEOUT_S = 600
+FAILED_KEY = "jaxtrack_sweep/failed/"  # + process id: that process's one-line error
+PROGRESS_KEY = "jaxtrack_sweep/progress/"  # + process id: blocks it has finished (process 0's wait resets on it)
 
 
 def _coordination_client():
@@ -1053,6 +1178,46 @@ def _announce(processes: int, message: str) -> None:
         client.key_value_set(ANNOUNCEMENT_KEY, message)
 
 
+def _key_values(prefix: str) -> dict[str, str]:
+    """{key: value} under ``prefix`` in the ``jax.distributed`` key-value store ({} without one)."""
+    client = _coordination_client()
+    if client is None:
+        return {}
+    try:
+        return dict(client.key_value_dir_get(prefix))
+    except Exception:  # noqa: BLE001 - an older client, or the store gone: nothing to learn from it
+        return {}
+
+
+def report_failure(process: int, message: str) -> None:
+    """Tell the other processes that this one stops with the one-line error ``message`` (process 0 then ends its
+    wait for the chunk files with that error instead of waiting for chunks that never come)."""
+    client = _coordination_client()
+    if client is not None:
+        try:
+            client.key_value_set(f"{FAILED_KEY}{process}", message, allow_overwrite=True)
+        except Exception:  # noqa: BLE001 - best effort: process 0's wait still ends at --merge-timeout
+            pass
+
+
+def _report_progress(process: int, done: int) -> None:
+    client = _coordination_client()
+    if client is not None:
+        try:
+            client.key_value_set(f"{PROGRESS_KEY}{process}", str(done), allow_overwrite=True)
+        except Exception:  # noqa: BLE001 - best effort (an older client): process 0 then sees the chunk files only
+            pass
+
+
+def _peer_failure(process: int) -> JaxtrackError | None:
+    """The error of another process that has reported a failure (:func:`report_failure`), else None."""
+    for key, message in sorted(_key_values(FAILED_KEY).items()):
+        peer = key.rsplit("/", 1)[-1]
+        if peer != str(process):
+            return JaxtrackError(f"process {peer} stopped: {message}")
+    return None
+
+
 def _await_announcement(out: Path, sha256: str) -> None:
     client = _coordination_client()
     if client is not None:
@@ -1066,26 +1231,62 @@ def _await_announcement(out: Path, sha256: str) -> None:
     deadline = time.monotonic() + ANNOUNCEMENT_TIMEOUT_S  # no key-value store: wait for process 0's sweep.toml
     while time.monotonic() < deadline:
         stored = out / "sweep.toml"
-        if stored.exists() and tomllib.loads(stored.read_text()).get("sha256") == sha256:
-            return
+        try:
+            if stored.exists() and config_lib.read_toml(stored, "sweep.toml").get("sha256") == sha256:
+                return
+        except ConfigError:  # unreadable yet: keep waiting (process 0 writes it atomically)
+            pass
         time.sleep(MERGE_POLL_S)
     raise JaxtrackError(f"{out / 'sweep.toml'}: process 0 did not prepare the directory for this sweep")
 
 
-def merge(out: Path, sw: Sweep, *, wait: bool, log=print) -> dict:
-    """Read every chunk file (waiting for those other processes still write), write table.npz / table.csv and
-    summary.json; returns the table."""
-    parts, announced = [], False
-    for chunk in range(sw.num_chunks):
-        while (columns := read_chunk(chunk_path(out, chunk), sw.sha256)) is None:
-            if not wait:
-                raise JaxtrackError(f"{chunk_path(out, chunk)} is missing; rerun with --resume")
-            if not announced:
-                log(f"process 0: waiting for the other processes' chunk files in {out / 'chunks'} ...")
-                announced = True
-            time.sleep(MERGE_POLL_S)
-        parts.append(columns)
-    table = {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}
+class PeerLost(JaxtrackError):
+    """Process 0 waited :data:`MERGE_TIMEOUT_S` (``--merge-timeout``) without progress for other processes' chunks:
+    they died or hang, and will not meet at ``jax.distributed``'s shutdown barrier either."""
+
+
+def merge(out: Path, sw: Sweep, *, wait: bool, log=print, processes: int = 1, process: int = 0,
+          timeout_s: float = MERGE_TIMEOUT_S) -> dict:
+    """Read every chunk file, write table.npz / table.csv; returns the table.
+
+    ``wait`` (several processes): wait for the chunks other processes still write, polling every
+    :data:`MERGE_POLL_S`. The wait is bounded: it ends with a one-line error as soon as another process reports its
+    own error (:func:`report_failure`), or with :class:`PeerLost` after ``timeout_s`` seconds in which no new chunk
+    file became readable and no other process reported a finished block, naming the missing (or unreadable) chunks
+    and the processes that write them (chunk c is process ``c % processes``'s)."""
+    parts: dict[int, dict] = {}
+    announced, deadline, progress = False, time.monotonic() + timeout_s, None
+    while True:
+        for chunk in range(sw.num_chunks):
+            if chunk not in parts and (columns := read_chunk(chunk_path(out, chunk), sw.sha256)) is not None:
+                parts[chunk] = columns
+                deadline = time.monotonic() + timeout_s
+        missing = [c for c in range(sw.num_chunks) if c not in parts]
+        if not missing:
+            break
+        if not wait:
+            raise JaxtrackError(f"{chunk_path(out, missing[0])} is missing; rerun with --resume")
+        failure = _peer_failure(process)
+        if failure is not None:
+            raise failure
+        reported = _key_values(PROGRESS_KEY)
+        if reported != progress:
+            progress, deadline = reported, max(deadline, time.monotonic() + timeout_s)
+        if time.monotonic() > deadline:
+            unreadable = [c for c in missing if chunk_path(out, c).exists()]
+            owners = sorted({c % processes for c in missing})
+            names = ", ".join(chunk_path(out, c).name + (" (unreadable)" if c in unreadable else "")
+                              for c in missing[:8]) + (f" and {len(missing) - 8} more" if len(missing) > 8 else "")
+            raise PeerLost(f"--merge-timeout {timeout_s:g}: no progress for {timeout_s:g} s; {len(missing)} chunk "
+                           f"file(s) still missing in {out / 'chunks'} ({names}) from process(es) "
+                           f"{', '.join(map(str, owners))} of {processes}; check those processes, then rerun with "
+                           "--resume")
+        if not announced:
+            log(f"process 0: waiting for the other processes' chunk files in {out / 'chunks'} (at most "
+                f"{timeout_s:g} s without progress) ...")
+            announced = True
+        time.sleep(min(MERGE_POLL_S, max(timeout_s / 10, 0.01)))
+    table = {name: np.concatenate([parts[c][name] for c in range(sw.num_chunks)]) for name in parts[0]}
     if not np.array_equal(table["index"], np.arange(sw.rollouts)):
         raise JaxtrackError(f"{out / 'chunks'}: the chunk files do not cover rollouts 0..{sw.rollouts - 1}")
     _save_npz(out / "table.npz", table)
@@ -1094,11 +1295,16 @@ def merge(out: Path, sw: Sweep, *, wait: bool, log=print) -> dict:
 
 
 def run(cfg: SweepConfig, out_dir, *, resume: bool = False, figures: bool | None = None, log=print,
-        progress_stream=None) -> dict | None:
+        progress_stream=None, merge_timeout: float = MERGE_TIMEOUT_S) -> dict | None:
     """Run (this process's share of) the sweep into ``out_dir``; process 0 merges and returns the summary
-    (``None`` on the other processes)."""
+    (``None`` on the other processes). ``merge_timeout``: see :func:`merge`.
+
+    With several processes, each reports its finished blocks and checks after each block whether another process
+    has stopped with an error (:func:`report_failure`); if so it stops too, naming it, so that every process reaches
+    ``jax.distributed``'s shutdown barrier and exits with code 2 instead of hanging there."""
     import jax
 
+    from jaxtrack import experiment as experiment_lib
     from jaxtrack.experiment import provenance
 
     out = Path(out_dir)
@@ -1119,6 +1325,9 @@ def run(cfg: SweepConfig, out_dir, *, resume: bool = False, figures: bool | None
         _await_announcement(out, sw.sha256)
     mine = [c for c in range(sw.num_chunks) if c % processes == process]
     todo = [c for c in mine if not (resume and read_chunk(chunk_path(out, c), sw.sha256) is not None)]
+    for chunk in todo:
+        if resume and chunk_path(out, chunk).exists():
+            log(f"  note: {chunk_path(out, chunk)} is unreadable (truncated or corrupted); it is computed again")
     devices = list(jax.local_devices())
     who = f"process {process}/{processes}: " if processes > 1 else ""
     log(f"jaxtrack sweep: {who}{sw.rollouts} rollouts of {sw.experiment.experiment['name']}/{sw.variant} "
@@ -1136,12 +1345,24 @@ def run(cfg: SweepConfig, out_dir, *, resume: bool = False, figures: bool | None
         log(f"  compiled for {len(devices)} device(s) in {stats['compile_s']:.1f} s")
         total = sum(min((c + 1) * sw.chunk_size, sw.rollouts) - c * sw.chunk_size for c in todo)
         bar = Progress(total, "sweep", progress_stream)
+        blocks_done = 0
+
+        def on_block(count):
+            nonlocal blocks_done
+            bar.update(count)
+            if processes > 1:
+                blocks_done += 1
+                _report_progress(process, blocks_done)
+                failure = _peer_failure(process)
+                if failure is not None:
+                    raise failure
+
         started = sw.start_chunk(todo[0], devices)
         for position, chunk in enumerate(todo):
             # The next chunk is dispatched before this one's metrics are computed, so the devices never wait for the
             # host (at most two chunks of trajectories in memory).
             following = sw.start_chunk(todo[position + 1], devices) if position + 1 < len(todo) else None
-            columns = sw.finish_chunk(started, bar.update)
+            columns = sw.finish_chunk(started, on_block)
             _save_npz(chunk_path(out, chunk), {**columns, "sha256": np.asarray(sw.sha256)})
             started = following
         bar.close()
@@ -1152,10 +1373,11 @@ def run(cfg: SweepConfig, out_dir, *, resume: bool = False, figures: bool | None
     (out / "chunks" / f"process_{process:03d}.json").write_text(json.dumps(stats) + "\n")
     if process != 0:
         return None
-    table = merge(out, sw, wait=processes > 1, log=log)
+    table = merge(out, sw, wait=processes > 1, log=log, processes=processes, process=process,
+                  timeout_s=merge_timeout)
     summary = summarize(table, sw.metric_names, sw.variant)
-    document = {**summary}
-    (out / "summary.json").write_text(json.dumps(document, indent=2) + "\n")
+    (out / "summary.json").write_text(json.dumps(experiment_lib.json_safe(summary), indent=2, allow_nan=False)
+                                      + "\n")
     (out / "provenance.json").write_text(json.dumps({"sweep_sha256": sw.sha256, "processes": processes,
                                                      **provenance()}, indent=2) + "\n")
     if figures if figures is not None else cfg.sweep["figures"]:
@@ -1207,13 +1429,20 @@ def replay(sweep_dir, index: int, out_dir, *, figures: bool | None = None, log=p
     stored = sweep_dir / "sweep.toml"
     if not stored.exists():
         raise JaxtrackError(f"SWEEP_DIR {str(sweep_dir)!r}: no sweep.toml (not a jaxtrack sweep directory)")
-    text = stored.read_text()
-    cfg = resolve(tomllib.loads(text), source=str(stored), base_dir=sweep_dir)
+    cfg, expected, inputs, versions = read_stored(stored)
     sw = Sweep(cfg, log=log)
-    expected = tomllib.loads(text).get("experiment_sha256")
     if sw.experiment_sha256 != expected:
         raise JaxtrackError(f"{cfg.sweep['experiment']}: the experiment config changed since the sweep (sha256 "
                             f"{sw.experiment_sha256[:12]} != {str(expected)[:12]}); replay needs the sweep's config")
+    changed = differing_keys({"inputs": inputs}, {"inputs": sw.inputs}) if inputs is not None else []
+    if inputs is None and sw.inputs:
+        log(f"  note: {stored} does not record the content of {', '.join(sw.inputs)} (an older sweep); not checked")
+    if changed:
+        raise JaxtrackError(f"{stored}: {', '.join(_named(k) for k in changed)} changed since the sweep (content "
+                            "sha256 differs); replay needs the sweep's inputs")
+    if versions != sw.versions:
+        log("  note: the sweep was run with " + ", ".join(f"{k} {v}" for k, v in versions.items())
+            + "; this build's rounding may move the row (module docstring, Reproducibility)")
     if not 0 <= index < sw.rollouts:
         raise JaxtrackError(f"INDEX {index}: outside the sweep's rollouts 0..{sw.rollouts - 1}")
     try:
@@ -1234,7 +1463,7 @@ def replay(sweep_dir, index: int, out_dir, *, figures: bool | None = None, log=p
     records = jax.device_get(sw.dispatch(np.asarray([index]), device))
     records = jax.tree.map(lambda leaf: leaf[lane:lane + 1], records)
     wall = time.perf_counter() - start
-    flag = bool(experiment.diverged(records.plant)[0])
+    flag = bool(experiment.records_diverged(records, [resolved])[0])
     with warnings.catch_warnings():  # as in the sweep: an undefined metric is NaN (null in metrics.json)
         warnings.simplefilter("ignore", RuntimeWarning)
         metrics = experiment.variant_metrics(records, 0, resolved, flag)
@@ -1254,7 +1483,7 @@ def replay(sweep_dir, index: int, out_dir, *, figures: bool | None = None, log=p
         "sweep": {"dir": str(sweep_dir), "sha256": sw.sha256, "index": index, "lane": lane, "batch": sw.batch,
                   "parameters": values, "params_max_relative_difference_to_direct_build": difference},
     }
-    (out / "metrics.json").write_text(json.dumps(document, indent=2) + "\n")
+    (out / "metrics.json").write_text(experiment.metrics_json(document))  # strict JSON: NaN -> null
     (out / "config.toml").write_text(config_lib.to_toml(rollout_cfg.as_dict()))
     arrays = _trajectory_arrays(records, sw.variant, resolved)
     np.savez_compressed(out / "trajectories.npz", **arrays)
@@ -1309,6 +1538,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--coordinator", metavar="HOST:PORT", help="jax.distributed coordinator (process 0's address)")
     parser.add_argument("--num-processes", metavar="N", type=int, help="number of processes (with --coordinator)")
     parser.add_argument("--process-id", metavar="I", type=int, help="this process's id in [0, N) (with --coordinator)")
+    parser.add_argument("--merge-timeout", metavar="S", type=float, default=MERGE_TIMEOUT_S,
+                        help="process 0 stops waiting for the other processes' chunk files after S seconds without "
+                             f"progress (default {MERGE_TIMEOUT_S:g})")
 
 
 def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
@@ -1319,32 +1551,58 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-figures", action="store_true", help="skip the matplotlib figures")
 
 
-def _initialize_distributed(args) -> None:
+def _check_flags(args) -> bool:
+    """Validate the multi-process flags and ``--merge-timeout`` (one-line errors naming the flag and its range);
+    True if the flags ask for several processes."""
+    timeout = getattr(args, "merge_timeout", MERGE_TIMEOUT_S)
+    if not (math.isfinite(timeout) and timeout > 0):
+        raise JaxtrackError(f"--merge-timeout {timeout:g}: expected a number of seconds > 0")
     given = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
     if not any(given):
-        return
+        return False
     if not all(given):
         raise JaxtrackError("--coordinator, --num-processes and --process-id go together")
     if args.num_processes < 1:
         raise JaxtrackError(f"--num-processes {args.num_processes}: expected an integer >= 1")
     if not 0 <= args.process_id < args.num_processes:
         raise JaxtrackError(f"--process-id {args.process_id}: expected an integer in [0, {args.num_processes})")
-    if ":" not in args.coordinator:
-        raise JaxtrackError(f"--coordinator {args.coordinator!r}: expected HOST:PORT")
-    import jax
-
-    jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
-                               process_id=args.process_id)
+    host, colon, port = args.coordinator.rpartition(":")
+    if not colon or not host:
+        raise JaxtrackError(f"--coordinator {args.coordinator!r}: expected HOST:PORT with a non-empty HOST")
+    if not (port.isascii() and port.isdigit() and 1 <= int(port) <= 65535):
+        raise JaxtrackError(f"--coordinator {args.coordinator!r}: PORT must be an integer in [1, 65535]")
+    return True
 
 
 def run_cli(args) -> int:
-    """``jaxtrack sweep``."""
+    """``jaxtrack sweep``.
+
+    With several processes, a process that stops with a one-line error first tells the others
+    (:func:`report_failure`; they stop after their current block, process 0's wait ends with it), so that all of
+    them reach ``jax.distributed``'s shutdown barrier and exit with code 2. Process 0 giving up on processes that
+    made no progress for ``--merge-timeout`` seconds (:class:`PeerLost`: dead or hung, they will never reach the
+    barrier) prints its error and exits with code 2 at once, without the barrier."""
+    distributed = _check_flags(args)
     overrides = list(args.set)
     if args.chunk_size is not None:
         overrides.append(f"sweep.chunk_size={args.chunk_size}")
     cfg = load(args.config, overrides)
-    _initialize_distributed(args)
-    run(cfg, args.out, resume=args.resume, figures=False if args.no_figures else None)
+    if distributed:
+        import jax
+
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    try:
+        run(cfg, args.out, resume=args.resume, figures=False if args.no_figures else None,
+            merge_timeout=args.merge_timeout)
+    except JaxtrackError as error:
+        if distributed:
+            report_failure(args.process_id, str(error))
+            if isinstance(error, PeerLost):
+                sys.stdout.flush()
+                print(f"jaxtrack: error: {error}", file=sys.stderr, flush=True)
+                os._exit(2)
+        raise
     return 0
 
 

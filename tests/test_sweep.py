@@ -386,3 +386,268 @@ def test_grid_is_a_full_factorial_and_rollouts_default_to_its_size(tmp_path):
     assert {p.name for p in paths} == {"histograms.png", "vs_terrain.friction.png", "vs_terrain.shear_modulus.png",
                                        "heatmap.png"}
     assert all(p.stat().st_size > 0 for p in paths)
+
+
+def test_rover_rows_use_the_rovers_divergence_limits_and_flag_non_finite_commands():
+    """A pdw (rover) block's rows are flagged with the rover's limits, as ``jaxtrack run`` flags them
+    (``experiment_pdw.diverged``: max(1 m/s, 10 |v_ref|), not the tracked vehicle's 50 m/s), and a NaN control
+    command flags its row although every plant state is finite (``experiment.records_diverged``)."""
+    import jax
+
+    from jaxtrack import engine, experiment, experiment_pdw
+
+    spec = {"sweep": {"experiment": str(REPO / "experiments" / "pdw_task1.toml"), "variant": "vfc", "rollouts": 4,
+                      "batch": 4, "chunk_size": 4, "metrics": ["slip"]},
+            "parameters": {"terrain.slope_deg": {"distribution": "uniform", "low": 0.0, "high": 2.0}}}
+    sw = sweep_lib.Sweep(sweep_lib.resolve(spec, ["experiment.duration=0.05", "evaluation.settle_time=0.02"]),
+                         log=lambda *_: None)
+    reference = sw.map.reference
+    shapes = jax.eval_shape(lambda p, s, k: engine.rollout(sw.loop, p, s, k, sw.num_steps)[1],
+                            reference.params, reference.initial_state, jax.random.key(0))
+    records = jax.tree.map(lambda s: np.zeros((4,) + s.shape, s.dtype), shapes)
+    velocity = np.array(records.plant.body_velocity)
+    velocity[1, -1, 0] = 2.0  # 2 m/s: far beyond the rover at 55 mm/s, far below the tracked vehicle's 50 m/s
+    control = jax.tree.map(np.array, records.control)
+    first = jax.tree.leaves(control)[0]
+    first[2, -1] = np.nan  # a NaN command, finite states
+    records = records._replace(plant=records.plant._replace(body_velocity=velocity), control=control)
+    assert not experiment.diverged(records.plant)[1]  # the tracked vehicle's limits would pass lane 1
+    expected = experiment_pdw.diverged(records, [sw.rollout_resolved(i) for i in range(4)])
+    assert expected.tolist() == [False, True, False, False]
+    assert sw.rows(records, np.arange(4))["diverged"].tolist() == [False, True, True, False]
+    # A short last block: lanes outside ``indices`` take a block rollout's config, their flags are dropped.
+    assert sw.rows(records, np.arange(2))["diverged"].tolist() == [False, True]
+
+
+def _circle_sweep_file(folder: Path, experiments: Path) -> Path:
+    path = folder / "sweep_circle.toml"
+    path.write_text(f"""
+[sweep]
+experiment = {json.dumps(str(experiments / "circle.toml"))}
+variant = "proposed"
+rollouts = 2
+batch = 2
+chunk_size = 2
+experiment_overrides = ["experiment.duration=0.1"]
+figures = false
+
+[parameters."terrain.friction"]
+distribution = "uniform"
+low = 0.45
+high = 0.5
+""")
+    return path
+
+
+def test_resume_refuses_changed_weights_or_versions(tmp_path, capsys, monkeypatch):
+    """The sweep's identity covers the content of the TVNN checkpoint the experiment loads (found beside a copy of
+    experiments/) and the versions: a resume after the weights were replaced, or under another jaxtrack version, is
+    refused naming what differs; the hash is of contents, not of where the files lie."""
+    experiments = tmp_path / "experiments"
+    shutil.copytree(REPO / "experiments", experiments, ignore=shutil.ignore_patterns("*.py"))
+    assert sweep_lib.input_hashes([experiments / "tvnn_loose_ground"]) == \
+        sweep_lib.input_hashes([REPO / "experiments" / "tvnn_loose_ground"])
+    config = _circle_sweep_file(tmp_path, experiments)
+    cfg = sweep_lib.load(config)
+    sw = sweep_lib.Sweep(cfg, log=lambda *_: None)
+    assert list(sw.inputs) == ["tvnn_loose_ground"]
+    out = tmp_path / "out"
+    (out / "chunks").mkdir(parents=True)
+    sweep_lib._prepare_directory(out, cfg, sw, resume=False)  # what a run writes first
+    sweep_lib._prepare_directory(out, cfg, sw, resume=True)  # the same inputs: accepted
+    stored = sweep_lib.read_stored(out / "sweep.toml")
+    assert stored[2] == sw.inputs and stored[3] == sw.versions
+    # another jaxtrack version
+    monkeypatch.setattr(sweep_lib, "build_versions", lambda: {**sw.versions, "jaxtrack_version": "0.0.0-other"})
+    newer = sweep_lib.Sweep(cfg, log=lambda *_: None)
+    with pytest.raises(sweep_lib.JaxtrackError, match="differs in jaxtrack_version"):
+        sweep_lib._prepare_directory(out, cfg, newer, resume=True)
+    monkeypatch.undo()
+    # the loose-ground network's weights replaced by the concrete one's (as an in-place retraining would)
+    shutil.rmtree(experiments / "tvnn_loose_ground" / "network")
+    shutil.copytree(REPO / "experiments" / "tvnn_concrete" / "network", experiments / "tvnn_loose_ground" / "network")
+    assert cli.main(["sweep", str(config), "--out", str(out), "--resume"]) == 2
+    message = capsys.readouterr().err.strip()
+    assert len(message.splitlines()) == 1 and message.startswith("jaxtrack: error: --resume")
+    assert "differs in the content of tvnn_loose_ground" in message
+
+
+def test_resume_recomputes_an_unreadable_chunk(workspace, reference):
+    """A truncated chunk file (a bad zip) is computed again on --resume, with a one-line note, like a missing one."""
+    out = workspace / "truncated"
+    shutil.copytree(reference, out)
+    chunk = out / "chunks" / "chunk_00004.npz"
+    chunk.write_bytes(chunk.read_bytes()[: chunk.stat().st_size // 2])
+    (out / "table.npz").unlink()
+    _, stdout, stderr = _jaxtrack(["sweep", workspace / "sweep.toml", "--out", out, "--chunk-size", 4, "--resume"],
+                                  workspace)
+    assert "Traceback" not in stderr
+    assert f"note: {chunk} is unreadable (truncated or corrupted); it is computed again" in stdout
+    assert json.loads((out / "chunks" / "process_000.json").read_text())["chunks_run"] == [4]
+    _assert_tables_equal(_table(reference), _table(out))
+
+
+def test_merge_wait_is_bounded_and_names_the_missing_chunks(reference, tmp_path, monkeypatch):
+    """Process 0's wait for the other processes' chunks ends with one line naming the missing (or unreadable)
+    chunks and their processes after ``timeout_s`` without progress; a chunk file that appears restarts the
+    timeout; another process's reported error ends the wait at once with it."""
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    (tmp_path / "chunks").mkdir()
+    for path in (reference / "chunks").glob("chunk_*.npz"):
+        shutil.copy(path, tmp_path / "chunks" / path.name)
+    with np.load(reference / "chunks" / "chunk_00000.npz") as data:
+        sw = SimpleNamespace(num_chunks=6, rollouts=ROLLOUTS, sha256=str(data["sha256"]))
+    held = {n: (tmp_path / "chunks" / f"chunk_0000{n}.npz").read_bytes() for n in (3, 5)}
+    (tmp_path / "chunks" / "chunk_00003.npz").unlink()
+    (tmp_path / "chunks" / "chunk_00005.npz").write_bytes(b"garbage")
+    start = time.monotonic()
+    with pytest.raises(sweep_lib.PeerLost) as error:
+        sweep_lib.merge(tmp_path, sw, wait=True, log=lambda *_: None, processes=2, timeout_s=0.3)
+    assert time.monotonic() - start < 10
+    message = str(error.value)
+    assert "\n" not in message and message.startswith("--merge-timeout 0.3: no progress for 0.3 s")
+    assert "(chunk_00003.npz, chunk_00005.npz (unreadable)) from process(es) 1 of 2" in message
+
+    # Chunk 3 appears after 1 s, chunk 5 after 2.5 s: the 2 s timeout restarts at chunk 3, so the merge completes.
+    def write_later():
+        for delay, n in ((1.0, 3), (1.5, 5)):
+            time.sleep(delay)
+            temporary = tmp_path / "chunks" / f"part_{n}.tmp"
+            temporary.write_bytes(held[n])
+            os.replace(temporary, tmp_path / "chunks" / f"chunk_0000{n}.npz")
+
+    writer = threading.Thread(target=write_later)
+    writer.start()
+    try:
+        table = sweep_lib.merge(tmp_path, sw, wait=True, log=lambda *_: None, processes=2, timeout_s=2.0)
+    finally:
+        writer.join()
+    _assert_tables_equal(_table(reference), table)
+    # Another process's one-line error (jax.distributed's key-value store) ends the wait with it.
+    (tmp_path / "chunks" / "chunk_00003.npz").unlink()
+    monkeypatch.setattr(sweep_lib, "_key_values", lambda prefix: {f"{prefix}1": "sweep.seed differs"}
+                        if prefix == sweep_lib.FAILED_KEY else {})
+    with pytest.raises(sweep_lib.JaxtrackError, match="^process 1 stopped: sweep.seed differs$"):
+        sweep_lib.merge(tmp_path, sw, wait=True, log=lambda *_: None, processes=2, timeout_s=60.0)
+
+
+@pytest.mark.parametrize("flags, named", [
+    (["--coordinator", "localhost:99999"], "PORT must be an integer in [1, 65535]"),
+    (["--coordinator", "localhost:abc"], "PORT must be an integer in [1, 65535]"),
+    (["--coordinator", "localhost:0"], "PORT must be an integer in [1, 65535]"),
+    (["--coordinator", ":7531"], "expected HOST:PORT with a non-empty HOST"),
+    (["--coordinator", "localhost"], "expected HOST:PORT"),
+    (["--merge-timeout", "0"], "--merge-timeout 0: expected a number of seconds > 0"),
+    (["--merge-timeout", "nan"], "--merge-timeout nan: expected a number of seconds > 0"),
+])
+def test_bad_multi_process_flags(tmp_path, capsys, flags, named):
+    path = tmp_path / "sweep.toml"
+    path.write_text(SWEEP_TOML)
+    if flags[0] == "--coordinator":
+        flags = [*flags, "--num-processes", "1", "--process-id", "0"]
+    assert cli.main(["sweep", str(path), "--out", str(tmp_path / "out"), *flags]) == 2
+    message = capsys.readouterr().err.strip()
+    assert len(message.splitlines()) == 1 and message.startswith("jaxtrack: error:") and named in message
+    assert not (tmp_path / "out").exists()
+
+
+def test_corrupt_sweep_toml_is_one_line_naming_it(workspace, reference, tmp_path, capsys):
+    out = tmp_path / "corrupt"
+    shutil.copytree(reference, out)
+    stored = out / "sweep.toml"
+    stored.write_text(stored.read_text() + "\n[sweep\n")
+    for argv in (["replay", str(out), "3", "--out", str(tmp_path / "replay")],
+                 ["sweep", str(workspace / "sweep.toml"), "--out", str(out), "--chunk-size", "4", "--resume"]):
+        assert cli.main(argv) == 2
+        message = capsys.readouterr().err.strip()
+        assert len(message.splitlines()) == 1 and message.startswith(f"jaxtrack: error: {stored}: malformed TOML")
+
+
+# An undefined metric (NaN, e.g. a correlation of a constant signal) in a replayed rollout.
+NAN_METRIC_DRIVER = """
+import sys
+from jaxtrack import cli, experiment
+
+original = experiment.variant_metrics
+
+
+def variant_metrics(*args, **kwargs):
+    return {**original(*args, **kwargs), "heading_error_final": float("nan")}
+
+
+experiment.variant_metrics = variant_metrics
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+def test_replay_writes_strict_json_with_null_for_nan(workspace, reference):
+    driver = workspace / "nan_metric_driver.py"
+    driver.write_text(NAN_METRIC_DRIVER)
+    out = workspace / "replay_nan"
+    process = subprocess.run([sys.executable, str(driver), "replay", str(reference), "5", "--out", str(out),
+                              "--no-figures"], env=_env(1, workspace / "xla_cache"), capture_output=True, text=True,
+                             timeout=600)
+    assert process.returncode == 0, process.stdout + process.stderr
+
+    def no_constants(name):
+        raise AssertionError(f"metrics.json holds {name}, which is not JSON")
+
+    document = json.loads((out / "metrics.json").read_text(), parse_constant=no_constants)
+    metrics = document["runs"]["loose_sand"]
+    assert metrics["heading_error_final"] is None
+    assert metrics["speed_rmse"] == _table(reference)["speed_rmse"][5]
+
+
+def test_affine_check_probes_more_than_the_middle():
+    """A leaf that is not affine but odd about the middle of the range (sin of the value in degrees over [-5, 5])
+    passes a midpoint check; the quarter points refuse it (it is off by ~1e-3 relative there, 100x the tolerance)."""
+    from types import SimpleNamespace
+
+    def build(assignment):
+        value = assignment["terrain.slope_deg"]
+        return SimpleNamespace(params={"slope": np.asarray(np.sin(np.radians(value)), np.float64),
+                                       "rate": np.asarray(2.0 * value + 1.0, np.float64)},
+                               initial_state=np.zeros(2), loop="loop", num_steps=10)
+
+    with pytest.raises(sweep_lib.ConfigError) as error:
+        sweep_lib.ParameterMap(build, {"terrain.slope_deg": (-5.0, 5.0)}, {})
+    message = str(error.value)
+    assert "\n" not in message and message.startswith("parameters.terrain.slope_deg: params['slope'] is not affine")
+    assert "at -2.5" in message
+
+    def affine(assignment):  # the same with the slope leaf affine: accepted
+        built = build(assignment)
+        built.params["slope"] = np.asarray(0.01 * assignment["terrain.slope_deg"], np.float64)
+        return built
+
+    kinds = sweep_lib.ParameterMap(affine, {"terrain.slope_deg": (-5.0, 5.0)}, {}).kinds["terrain.slope_deg"]
+    assert sorted(kinds.values()) == ["affine", "affine"]
+
+
+def test_a_failing_process_stops_the_others_with_exit_code_2(workspace, reference):
+    """Two processes whose configs differ (``--set sweep.seed=1`` on process 1 only): process 1's one-line error
+    reaches process 0, which stops too, naming it, instead of waiting forever for process 1's chunks; both exit
+    with code 2 (none hangs in jax.distributed's shutdown barrier)."""
+    with socket.socket() as probe:
+        probe.bind(("localhost", 0))
+        port = probe.getsockname()[1]
+    common = ["sweep", workspace / "sweep.toml", "--out", workspace / "failing_processes", "--coordinator",
+              f"localhost:{port}", "--num-processes", 2, "--merge-timeout", 120]
+    processes = [_jaxtrack([*common, "--process-id", 0], workspace, wait=False),
+                 _jaxtrack([*common, "--process-id", 1, "--set", "sweep.seed=1"], workspace, wait=False)]
+    outputs = []
+    for process in processes:
+        try:
+            outputs.append(process.communicate(timeout=180))
+        except subprocess.TimeoutExpired:
+            for other in processes:
+                other.kill()
+            raise AssertionError("a process of a failing multi-process sweep hangs") from None
+    errors = [stderr.strip().splitlines() for _, stderr in outputs]
+    assert [p.returncode for p in processes] == [2, 2], outputs
+    assert errors[1] == ["jaxtrack: error: process 0 runs a different sweep (sha256 differs); start every process "
+                         "with the same config and --set options"]
+    assert errors[0][-1] == "jaxtrack: error: process 1 stopped: " + errors[1][0][len("jaxtrack: error: "):]
