@@ -894,7 +894,7 @@ def measure_numpy_circle(built, batch: int, steps: int, dtype) -> dict:
     return _measure_numpy("circle", bench_numpy_position.rollout, params, built.initial_state, batch, steps,
                           lambda final: final.plant.x, control_period=built.loop.control_period,
                           substeps=built.loop.substeps, initial_pose=built.loop.controller.initial_pose,
-                          dtype=np.dtype(dtype))
+                          tvnn_symmetry=built.loop.controller.tvnn_symmetry, dtype=np.dtype(dtype))
 
 
 def run_circle(settings: Settings, log=None, progress=None) -> tuple[list[dict], dict, dict]:

@@ -78,6 +78,13 @@ class Constants:
         self.output_bias = get(layers["output"]["bias"])[0]
         self.input_mean, self.input_scale = get(net.input_mean), get(net.input_scale)
         self.output_mean, self.output_scale = get(net.output_mean), get(net.output_scale)
+        scaled = self.hidden_kernel / self.input_scale[:, None]
+        offset = self.hidden_bias - (self.input_mean / self.input_scale) @ self.hidden_kernel
+        mirrored = scaled[[1, 0, 2, 4, 3]]
+        self.symmetric_kernel = np.concatenate([scaled, mirrored, -scaled, -mirrored], axis=1)  # (5, 60)
+        self.symmetric_bias = np.tile(offset, 4)
+        output = 0.25 * self.output_scale * self.output_kernel
+        self.symmetric_output = np.concatenate([output, output, -output, -output])
         self.dtype = np.dtype(dtype)
 
 
@@ -152,6 +159,12 @@ def tvnn(c: Constants, features):
     return c.output_mean + c.output_scale * (hidden @ c.output_kernel + c.output_bias)
 
 
+def tvnn_symmetric(c: Constants, features):
+    """v_x^NN (B,) averaged over the mirror and reversal, as one 5 → 60 → 1 network on raw features
+    (``observers.tvnn.apply_symmetric`` and ``symmetric_layers``)."""
+    return np.tanh(features @ c.symmetric_kernel + c.symmetric_bias) @ c.symmetric_output
+
+
 def controller_init(c: Constants, measurement: bn.Measurement, initial_pose) -> PositionState:
     """``PositionController.init`` from the tick-0 measurement."""
     batch = measurement.gyro.shape[0]
@@ -178,7 +191,8 @@ def controller_step(c: Constants, s: PositionState, m: bn.Measurement, time, use
         s.dob_output, s.dob_input, s.previous_torque, motor_velocity, c.motor_inertia, c.dob_cutoff, period
     )
     accel_x = m.accel[:, 0]
-    network_velocity = tvnn(c, np.concatenate([motor_velocity, accel_x[:, None], dob], axis=-1))
+    network = tvnn_symmetric if c.tvnn_symmetry == "mirror_odd" else tvnn
+    network_velocity = network(c, np.concatenate([motor_velocity, accel_x[:, None], dob], axis=-1))
     naive_velocity = 0.5 * c.sprocket_radius * (motor_velocity[:, 0] + motor_velocity[:, 1])
     source = naive_velocity if c.velocity_source > 0.5 else network_velocity
     predicted = s.velocity_estimate + period * (accel_x - s.accel_bias_estimate)
@@ -261,6 +275,7 @@ def rollout(
     control_period: float,
     substeps: int,
     initial_pose,
+    tvnn_symmetry: str = "mirror_odd",
     seed: int = 0,
     dtype=np.float32,
     record: bool = False,
@@ -271,8 +286,8 @@ def rollout(
       params: :class:`jaxtrack.engine.LoopParams` of the position loop (plant leaves () or (batch,), sensor and
         controller leaves shared).
       initial_state: :class:`jaxtrack.plants.tracked.TrackedState`, unbatched or (batch, ...).
-      control_period, substeps: as :class:`jaxtrack.engine.ClosedLoop`; initial_pose: the controller's
-        ``initial_pose`` (3,).
+      control_period, substeps: as :class:`jaxtrack.engine.ClosedLoop`; initial_pose, tvnn_symmetry: the
+        controller's ``initial_pose`` (3,) and ``tvnn_symmetry``.
       record: also return the plant pose (num_steps + 1, batch, 3) at every tick.
 
     Returns:
@@ -282,6 +297,7 @@ def rollout(
     rng = np.random.default_rng(seed)
     plant_c = bn.PlantConstants(params.plant, dtype)
     controller_c = Constants(params.controller, dtype)
+    controller_c.tvnn_symmetry = tvnn_symmetry
     use_matrix_d = bool(controller_c.use_matrix_d > 0.5)
     sensor_p = params.sensors
     plant = bn.plant_state_from_tracked(initial_state, batch, dtype)

@@ -295,6 +295,8 @@ KIND_SCHEMAS["position"] = {
                                    "it is positive feedback, controllers/position.py step 12)"),
         "distribution": _choice("itc", ("itc", "matrix_d"), "driving-force distribution"),
         "observer_method": _choice("tustin", ("tustin", "backward_euler", "zoh"), "discretisation of DOB/DFOB/WOB"),
+        "tvnn_symmetry": _choice("mirror_odd", ("none", "mirror_odd"), "TVNN as trained, or averaged over the plant's "
+                                 "left-right mirror and reversal (observers/tvnn.py apply_symmetric; 4 evaluations)"),
         "velocity_source": _choice("tvnn", ("tvnn", "encoder"), "translational velocity estimate"),
         "tvnn_checkpoint": Field("str", "auto", help="TVNN checkpoint directory (relative to the config file's folder "
                                  "or absolute; 'auto': the shipped network of the terrain.surface preset's ground "
@@ -343,7 +345,8 @@ def schema(kind: str) -> dict[str, dict[str, Field]]:
 SCHEMA = schema("crawler_velocity")
 
 STATIC_SECTIONS = ("experiment", "output")
-STATIC_KEYS = ("controller.kind", "controller.observer_method", "trajectory.start_at_command", "trajectory.name")
+STATIC_KEYS = ("controller.kind", "controller.observer_method", "controller.tvnn_symmetry", "trajectory.start_at_command",
+               "trajectory.name")
 
 
 def _schema_field(section: str, key: str, table: dict) -> Field:

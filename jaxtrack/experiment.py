@@ -247,7 +247,8 @@ def _build_position(resolved: dict, config_dir: Path) -> Built:
         heading=heading.default_params(exp["control_period"], sensors_cfg["gyro_noise_std"],
                                        calibration_samples=sensors_cfg["gyro_calibration_samples"], dtype=dtype),
     )
-    loop = _tracked_loop(position.PositionController(observer_method=ctrl["observer_method"], initial_pose=pose), exp)
+    loop = _tracked_loop(position.PositionController(observer_method=ctrl["observer_method"], initial_pose=pose,
+                                                     tvnn_symmetry=ctrl["tvnn_symmetry"]), exp)
     initial_state = tracked.rest_state(pose, dtype)
     return Built(loop, engine.LoopParams(plant_params, sensor_params, controller_params), initial_state, _num_steps(exp))
 

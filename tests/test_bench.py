@@ -316,7 +316,8 @@ def test_circle_numpy_loop_is_the_jax_loop():
     )(params, keys)
     np_final, np_poses = bench_numpy_position.rollout(
         params, built.initial_state, batch, steps, control_period=built.loop.control_period,
-        substeps=built.loop.substeps, initial_pose=built.loop.controller.initial_pose, dtype=np.float64, record=True,
+        substeps=built.loop.substeps, initial_pose=built.loop.controller.initial_pose,
+        tvnn_symmetry=built.loop.controller.tvnn_symmetry, dtype=np.float64, record=True,
     )
     jax_poses = np.concatenate([np.swapaxes(np.asarray(record.plant.pose), 0, 1), np.asarray(final.plant.pose)[None]])
     assert np.min(jax_poses[-1, :, 0]) > 0.05  # the vehicles drove along the circle

@@ -28,6 +28,64 @@ def test_network_shape_is_5_15_1_with_tanh_hidden_and_linear_output():
     assert batch.shape == (2,)
 
 
+def test_symmetric_tvnn_is_mirror_invariant_odd_and_the_average_of_the_four_evaluations():
+    """apply_symmetric = ¼ [f(x) + f(Px) − f(−x) − f(−Px)] (P: right ↔ left) for a random network with non-zero
+    standardisation: it is invariant under P, odd, zero at zero, and it is the average of the four evaluations
+    (float64, to 1e-14 of the values' scale), while the network itself is neither."""
+    params = tvnn.init(jax.random.key(1), input_mean=[0.3, -0.2, 0.1, 0.05, -0.04], input_scale=[2.0, 3.0, 0.5, 0.2,
+                       0.3], output_mean=0.02, output_scale=0.4, dtype=jnp.float64)
+    x = jax.random.normal(jax.random.key(2), (64, 5), jnp.float64) * jnp.asarray([20.0, 20.0, 1.0, 0.3, 0.3])
+    mirrored = x[:, [1, 0, 2, 4, 3]]
+    value = tvnn.apply_symmetric(params, x)
+    assert np.max(np.abs(np.asarray(tvnn.apply(params, x) - tvnn.apply(params, mirrored)))) > 1e-3  # f is not
+    np.testing.assert_allclose(tvnn.apply_symmetric(params, mirrored), value, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(tvnn.apply_symmetric(params, -x), -value, rtol=0, atol=1e-15)
+    assert float(tvnn.apply_symmetric(params, jnp.zeros(5, jnp.float64))) == 0.0
+    by_hand = 0.25 * (tvnn.apply(params, x) + tvnn.apply(params, mirrored) - tvnn.apply(params, -x)
+                      - tvnn.apply(params, -mirrored))
+    # one wider network with the standardisation folded in (tvnn.symmetric_layers): the same sum, other rounding
+    np.testing.assert_allclose(value, by_hand, rtol=0, atol=1e-14 * float(np.max(np.abs(by_hand))))
+
+
+def test_with_the_symmetric_tvnn_the_mirrored_circle_is_the_mirror_image():
+    """The tracked plant, sensors and controller are symmetric under the left–right mirror (x, y, φ) → (x, −y, −φ);
+    with ``tvnn_symmetry = "mirror_odd"`` so is the whole loop: the clockwise circle (b = −0.4) from the mirrored
+    start is the mirror image of the bundled counter-clockwise one (noise off, float64, 2 s), to 1e-9 m. With the
+    shipped network as trained (``"none"``) it is not (measured: 20 s on loose sand with noise, mean positioning
+    error 0.018 m counter-clockwise against 0.031 m clockwise, 0.010 m both ways with the symmetric network)."""
+    import dataclasses
+    from pathlib import Path
+
+    from jaxtrack import config, engine, experiment
+
+    root = Path(__file__).resolve().parent.parent
+    quiet = ["experiment.dtype=float64", "experiment.duration=2.0"] + [
+        f"sensors.{key}=0" for key in ("gyro_noise_std", "accel_noise_std", "gyro_bias_std", "accel_bias_std",
+                                       "camera_noise_std")]
+
+    def poses(symmetry, clockwise):
+        cfg = config.load(root / "experiments" / "circle.toml", quiet + [f"controller.tvnn_symmetry={symmetry}"])
+        name = next(iter(cfg.variants))
+        built = experiment.build_variant(cfg.variants[name], experiment.config_directory(cfg), name)
+        params, loop, initial = built.params, built.loop, built.initial_state
+        if clockwise:
+            controller = params.controller
+            trajectory = controller.trajectory._replace(b=-controller.trajectory.b)
+            params = params._replace(controller=controller._replace(trajectory=trajectory))
+            pose = np.asarray(initial.pose) * np.asarray([1.0, -1.0, -1.0])
+            initial = initial._replace(pose=jnp.asarray(pose))
+            loop = dataclasses.replace(loop, controller=dataclasses.replace(loop.controller,
+                                                                            initial_pose=tuple(float(v) for v in pose)))
+        _, records = engine.rollout_jit(loop, params, initial, jax.random.key(0), built.num_steps, remat=False)
+        return np.asarray(records.plant.pose)
+
+    counter = poses("mirror_odd", False)
+    assert np.ptp(counter[:, 1]) > 0.01  # it drove a piece of the circle
+    np.testing.assert_allclose(poses("mirror_odd", True), counter * np.asarray([1.0, -1.0, -1.0]), rtol=0, atol=1e-9)
+    asymmetric = poses("none", True) - poses("none", False) * np.asarray([1.0, -1.0, -1.0])
+    assert np.max(np.abs(asymmetric[:, :2])) > 1e-6
+
+
 def test_training_round_trip_and_beats_a_constant(tmp_path):
     config = tmp_path / "train.toml"
     config.write_text(

@@ -8,7 +8,12 @@ Evaluation order of one tick k (measurement y_k; every one-sample delay is named
 2. motor DOBs (Fig. 2, cutoff g_DOB): τ̂_i^dis = Q(τ_{i,k−1} + g J_mn θ̇_i) − g J_mn θ̇_i, with the torque *applied
    during the last period* τ_{k−1} (one-sample delay, the only causal choice);
 3. TVNN (Fig. 2): v_x^NN from (θ̇_r, θ̇_l, a_x, τ̂_r^dis, τ̂_l^dis); ``velocity_source = 1`` replaces it by the
-   slip-blind encoder estimate R(θ̇_r + θ̇_l)/2 (the naive baseline). The loop uses v̂_x, the TVNN fused with the
+   slip-blind encoder estimate R(θ̇_r + θ̇_l)/2 (the naive baseline). By default the network is evaluated
+   averaged over the plant's left–right mirror and reversal (``tvnn_symmetry = "mirror_odd"``,
+   :func:`jaxtrack.observers.tvnn.apply_symmetric`; not in the paper): the shipped networks as trained gave a
+   clockwise circle 0.031 m mean positioning error against 0.018 m counter-clockwise (loose sand, 20 s), and a
+   pivot turn drifting 0.068 m one way and 0.003 m the other; averaged, 0.010 m both ways and 0.003 m both ways.
+   The loop uses v̂_x, the TVNN fused with the
    accelerometer by a complementary filter that also estimates the accelerometer bias b̂_a (a steady-state Kalman
    filter of v̇ = a_x − b_a, ḃ_a = 0 with v^NN as the measurement, gains k_1 = 2 g_v, k_2 = g_v², critically damped
    at g_v = ``velocity_fusion_cutoff``): with v⁻ = v̂_{k−1} + T (a_x,k − b̂_{k−1}) and e = v^NN_k − v⁻,
@@ -210,11 +215,14 @@ class PositionController:
       initial_pose: (x, y, φ) the controller believes at t = 0 (the response position starts there).
       gradients: the gradient treatment of the non-smooth points (module docstring); forward values are bitwise
       those of the exact loop unless a point is "smooth".
+      tvnn_symmetry: "mirror_odd" (default) evaluates the TVNN through
+      :func:`jaxtrack.observers.tvnn.apply_symmetric`, "none" as trained (:func:`jaxtrack.observers.tvnn.apply`).
     """
 
     observer_method: str = "tustin"
     initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gradients: Treatments = ALL_EXACT
+    tvnn_symmetry: str = "mirror_odd"
 
     def init(self, params: PositionParams, measurement) -> PositionState:
         dtype = measurement.gyro.dtype
@@ -249,7 +257,8 @@ class PositionController:
         )
         # 3. translational velocity
         features = tvnn_features(motor_velocity, measurement.accel[0], dob_estimate)
-        network_velocity = tvnn.apply(p.network, features)
+        network_velocity = (tvnn.apply_symmetric if self.tvnn_symmetry == "mirror_odd" else tvnn.apply)(
+            p.network, features)
         naive_velocity = 0.5 * p.sprocket_radius * (motor_velocity[0] + motor_velocity[1])
         source_velocity = jnp.where(p.velocity_source > 0.5, naive_velocity, network_velocity)
         velocity_estimate, accel_bias_estimate = fuse_velocity(

@@ -58,6 +58,45 @@ def apply(params: TVNNParams, features):
     return params.output_mean + params.output_scale * TVNN().apply(params.network, standardised)
 
 
+SYMMETRIES = ("none", "mirror_odd")
+_MIRROR = (1, 0, 2, 4, 3)  # FEATURES with right and left swapped
+
+
+def symmetric_layers(params: TVNNParams):
+    """(kernel (5, 60), bias (60,), output (60,)) of the 5 → 60 tanh → 1 network that computes
+    :func:`apply_symmetric` on *raw* features in one pass: the standardisation folded into the hidden layer
+    (A = W/σ, d = c − (μ/σ) W for hidden weights W (5, 15), biases c), the four evaluations as four blocks of hidden
+    units with the mirrored and negated kernels [A, PA, −A, −PA] and the bias d in each (P permutes the rows: feature
+    i of Px is feature P(i) of x), and the output weights ¼ s [o, o, −o, −o] (s: output scale, o: output weights).
+    The output bias and the output mean cancel in the signed sum, exactly."""
+    layers = params.network["params"]
+    weights, biases = layers["hidden"]["kernel"], layers["hidden"]["bias"]
+    scaled = weights / params.input_scale[:, None]
+    offset = biases - (params.input_mean / params.input_scale) @ weights
+    mirrored = scaled[jnp.asarray(_MIRROR)]
+    kernel = jnp.concatenate([scaled, mirrored, -scaled, -mirrored], axis=1)
+    output = 0.25 * params.output_scale * layers["output"]["kernel"][:, 0]
+    return kernel, jnp.tile(offset, 4), jnp.concatenate([output, output, -output, -output])
+
+
+def apply_symmetric(params: TVNNParams, features):
+    """v̂_x [m/s] of :func:`apply` made mirror-invariant and odd by averaging over the plant's symmetries:
+    ¼ [f(x) + f(Px) − f(−x) − f(−Px)], P swapping right and left (θ̇_r ↔ θ̇_l, τ̂_r ↔ τ̂_l; a_x unchanged).
+
+    Why: the tracked plant is exactly symmetric under the left–right mirror (v_x unchanged) and under reversal
+    (every input and v_x negate), but a network trained on finite data is not: the shipped checkpoints give
+    1–2 mm/s at zero input and different speeds for mirrored turns, which a position loop integrates into
+    direction-dependent drift. The average is the projection of f onto the functions with both symmetries, exact
+    by construction for any weights. For a target with both symmetries and an input distribution invariant under
+    them it is an orthogonal projection, so its mean-square error is never larger than the network's own.
+
+    Computed as one wider network (:func:`symmetric_layers`): one (…, 5) × (5, 60) product and 60 tanh per call,
+    instead of four passes of the 15-unit network (measured on the circle loop at batch 4096, float32, two host
+    devices: the four stacked passes cost 7 % of its forward rate)."""
+    kernel, bias, output = symmetric_layers(params)
+    return jnp.tanh(features @ kernel + bias) @ output
+
+
 def astype(params: TVNNParams, dtype) -> TVNNParams:
     """Cast every leaf to ``dtype``."""
     return jax.tree.map(lambda x: jnp.asarray(x, dtype), params)
