@@ -238,7 +238,8 @@ def controller_step(c: Constants, s: PositionState, m: bn.Measurement, time, use
         diagonal = c.mass / 4 + c.yaw_inertia / w**2 + c.motor_inertia / r**2
         off_diagonal = c.mass / 4 - c.yaw_inertia / w**2
         inertia = r**2 * np.asarray([[diagonal, off_diagonal], [off_diagonal, diagonal]], c.dtype)
-        d = np.linalg.inv(jacobian) @ inertia / r
+        inverse = np.linalg.inv(jacobian)
+        d = (inertia @ inverse if c.matrix_d_consistent > 0.5 else inverse @ inertia) / r  # distribution.matrix_d
         force_reference = np.stack([forward_accel_ref, yaw_accel_ref], axis=-1) @ d.T
     else:
         inverse_rate = yaw_rate / (yaw_rate**2 + c.turning_rate_floor**2)

@@ -294,6 +294,8 @@ KIND_SCHEMAS["position"] = {
         "dob_compensation": _bool(False, "add the motor DOB estimate to the motor torque (off: with this force loop "
                                    "it is positive feedback, controllers/position.py step 12)"),
         "distribution": _choice("itc", ("itc", "matrix_d"), "driving-force distribution"),
+        "matrix_d_form": _choice("as_printed", ("as_printed", "consistent"), "matrix D of eq. 38 as printed "
+                                 "(J^-1 M_n / R, the paper's baseline) or in the consistent order M_n J^-1 / R"),
         "observer_method": _choice("tustin", ("tustin", "backward_euler", "zoh"), "discretisation of DOB/DFOB/WOB"),
         "tvnn_symmetry": _choice("mirror_odd", ("none", "mirror_odd"), "TVNN as trained, or averaged over the plant's "
                                  "left-right mirror and reversal (observers/tvnn.py apply_symmetric; 4 evaluations)"),

@@ -233,6 +233,7 @@ def _build_position(resolved: dict, config_dir: Path) -> Built:
         wob_yaw_compensation=1.0 if ctrl["wob_yaw_compensation"] else 0.0,
         dob_compensation=1.0 if ctrl["dob_compensation"] else 0.0,
         use_matrix_d=1.0 if ctrl["distribution"] == "matrix_d" else 0.0,
+        matrix_d_consistent=1.0 if ctrl["matrix_d_form"] == "consistent" else 0.0,
         velocity_source=1.0 if ctrl["velocity_source"] == "encoder" else 0.0,
         turning_rate_floor=ctrl["turning_rate_floor"],
         velocity_fusion_cutoff=ctrl["velocity_fusion_cutoff"],

@@ -177,6 +177,13 @@ def test_matrix_d_against_hand_computation():
     # As printed, a yaw acceleration asks both crawlers for forces of the same sign (the interference of Fig. 8).
     yaw_column = np.asarray(distribution.matrix_d(m, w, jv, jm, r))[:, 1]
     assert np.all(yaw_column > 0)
+    # Consistent order, a pure yaw acceleration: opposite forces ±(J_v/W + J_m W/(2R²)) φ̈ (rigid-body inverse
+    # dynamics with the crawler inertia), and matrix_d_forces selects either form by its numeric switch.
+    np.testing.assert_allclose(consistent @ [0.0, 1.0], np.array([1.0, -1.0]) * (jv / w + jm * w / (2 * r**2)),
+                               rtol=1e-12)
+    for switch, expected in ((0.0, by_hand), (1.0, consistent)):
+        forces = distribution.matrix_d_forces(0.3, -2.0, m, w, jv, jm, r, consistent=switch)
+        np.testing.assert_allclose(np.asarray(forces), expected @ [0.3, -2.0], rtol=1e-12)
 
 
 def test_heading_filter_estimates_gyro_bias_while_moving():

@@ -25,7 +25,10 @@ J = [[R/2, R/2], [R/W, −R/W]] (eq. 13), M_n = R² [[m/4 + J_v/W² + J_m/R², m
 J_m/R²]]. As printed (J⁻¹ before M_n) the product mixes the rows of translational and rotational acceleration,
 so that a yaw acceleration demands forces of the *same* sign on both crawlers — the interference the paper shows
 in Fig. 8. ``matrix_d(..., order="consistent")`` gives the dimensionally consistent M_n J⁻¹ / R (rigid-body inverse
-dynamics) for comparison; the experiments use the printed form, which is what the paper compared against.
+dynamics), selected by ``controller.matrix_d_form = "consistent"``; the bundled experiments use the printed form,
+which is what the paper compared against. With the consistent D the turning run's heading error is ITC's (measured
+2026-12-24 on ``experiments/turning.toml``, README): in simulation the ITC distribution's advantage over matrix D
+(Figs. 8–9) comes from the printed D's row mixing, not from the weighting.
 """
 
 from __future__ import annotations
@@ -72,7 +75,11 @@ def matrix_d(mass, tread, yaw_inertia, motor_inertia, sprocket_radius, order: st
     raise ValueError(f"matrix_d order {order!r}: allowed 'as_printed', 'consistent'")
 
 
-def matrix_d_forces(forward_accel, yaw_accel, mass, tread, yaw_inertia, motor_inertia, sprocket_radius):
-    """(2,) [N] F = D [v̇, φ̈]ᵀ with the printed D of eq. (38)."""
-    d = matrix_d(mass, tread, yaw_inertia, motor_inertia, sprocket_radius)
+def matrix_d_forces(forward_accel, yaw_accel, mass, tread, yaw_inertia, motor_inertia, sprocket_radius,
+                    consistent=0.0):
+    """(2,) [N] F = D [v̇, φ̈]ᵀ with the D of eq. (38): as printed, or the consistent order where ``consistent``
+    > 0.5 (a numeric switch, so that variants with either form run in one batch)."""
+    printed = matrix_d(mass, tread, yaw_inertia, motor_inertia, sprocket_radius)
+    rigid = matrix_d(mass, tread, yaw_inertia, motor_inertia, sprocket_radius, order="consistent")
+    d = jnp.where(consistent > 0.5, rigid, printed)
     return d @ jnp.stack([forward_accel, yaw_accel])

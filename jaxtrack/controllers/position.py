@@ -92,7 +92,8 @@ class PositionParams(NamedTuple):
       dob_cutoff, dfob_cutoff, wob_cutoff: [rad/s]; velocity_filter_cutoff: [rad/s]; velocity_fusion_cutoff: g_v
       [rad/s] of the TVNN–accelerometer complementary filter (module docstring, step 3).
       vtvc_gain: K_vt [-]; velocity_p: K_vp [1/s]; vtvc_limit: [rad/s]; vtvc_speed_floor: ε [m/s].
-      vtvc_enabled, wob_compensation, use_matrix_d: switches (0.0 or 1.0).
+      vtvc_enabled, wob_compensation, use_matrix_d: switches (0.0 or 1.0); matrix_d_consistent: 1.0 for the
+      consistent order of matrix D (:func:`jaxtrack.controllers.distribution.matrix_d`), 0.0 as printed.
       velocity_source: 0.0 TVNN, 1.0 encoder average (naive).
       turning_rate_floor: [rad/s] regularisation of 1/φ̇ in the turning centre (eqs. 16–17).
       mass [kg], tread [m], sprocket_radius [m], motor_inertia [kg m²], yaw_inertia [kg m²]: nominal model.
@@ -118,6 +119,7 @@ class PositionParams(NamedTuple):
     vtvc_enabled: jax.Array
     wob_compensation: jax.Array
     use_matrix_d: jax.Array
+    matrix_d_consistent: jax.Array
     velocity_source: jax.Array
     dob_compensation: jax.Array
     wob_yaw_compensation: jax.Array
@@ -309,7 +311,8 @@ class PositionController:
             p.mass, p.tread, p.yaw_inertia, p.turning_rate_floor, treat("weight_clip"),
         )
         force_d = distribution.matrix_d_forces(
-            forward_accel_ref, yaw_accel_ref, p.mass, p.tread, p.yaw_inertia, p.motor_inertia, p.sprocket_radius
+            forward_accel_ref, yaw_accel_ref, p.mass, p.tread, p.yaw_inertia, p.motor_inertia, p.sprocket_radius,
+            p.matrix_d_consistent,
         )
         # Both distributions are evaluated (a few flops) so that the choice stays a numeric leaf: the variants
         # "itc" and "matrix_d" then run side by side in one vmapped batch.
@@ -380,6 +383,7 @@ def default_params(trajectory: TrajectoryParams, network: tvnn.TVNNParams, dtype
         vtvc_enabled=1.0,
         wob_compensation=1.0,
         use_matrix_d=0.0,
+        matrix_d_consistent=0.0,
         velocity_source=0.0,
         dob_compensation=0.0,
         wob_yaw_compensation=0.0,
