@@ -119,8 +119,10 @@ def test_force_loop_poles_with_dfob_delay():
 
 
 def test_force_loop_of_the_controller_matches_the_linear_model():
-    """The controller's force PI on the DFOB, fed a constant reference with J_c ≈ 0, against python-control."""
-    from jaxtrack.controllers.position import PositionController  # noqa: F401  (the integral form lives there)
+    """The controller's force PI (position.force_pi_step) on the DFOB, fed a constant reference with J_c ≈ 0,
+    against python-control; and its anti-windup: with a limit the loop reaches, the integral stops while the
+    output is saturated in the error's direction."""
+    from jaxtrack.controllers import position
 
     q = _reference_filter("tustin")
     z = ct.tf([1, 0], [1], PERIOD)
@@ -130,15 +132,26 @@ def test_force_loop_of_the_controller_matches_the_linear_model():
     expected = ct.forced_response(closed, U=reference).outputs
     # Same loop written as the controller computes it (integral includes the current error; DFOB input is the
     # previous tick's motor force; the inertial term vanishes with v̂ = 0).
-    state = first_order.lowpass_init(jnp.zeros(()))
-    integral, previous_force, estimates = 0.0, 0.0, []
-    for r in reference:
-        state, estimate = first_order.disturbance_step(state, previous_force, 0.0, 0.0, CUTOFF, PERIOD, "tustin")
-        error = r - float(estimate)
-        integral += PERIOD * error
-        previous_force = kp * error + ki * integral
-        estimates.append(float(estimate))
+    def run(limit):
+        state = first_order.lowpass_init(jnp.zeros(()))
+        integral, previous_force, estimates, integrals = 0.0, 0.0, [], []
+        for r in reference:
+            state, estimate = first_order.disturbance_step(state, previous_force, 0.0, 0.0, CUTOFF, PERIOD, "tustin")
+            previous_force, integral = position.force_pi_step(integral, r - estimate, kp, ki, limit, PERIOD)
+            estimates.append(float(estimate))
+            integrals.append(float(integral))
+        return np.asarray(estimates), np.asarray(integrals)
+
+    estimates, _ = run(1e9)
     np.testing.assert_allclose(estimates, expected, atol=1e-9)
+    # Limit 0.5 of a unit reference: the output saturates at 0.5 and the estimate settles there; the integral is
+    # held (it would grow by T e = 1.5e-3 per tick without the anti-windup) while the candidate output
+    # K_fp e + K_fi (I + T e) stays beyond the limit.
+    estimates, integrals = run(0.5)
+    assert estimates[-1] == pytest.approx(0.5, abs=1e-6)
+    assert np.ptp(integrals[100:]) == 0.0
+    error = 1.0 - estimates[-1]
+    assert kp * error + ki * (integrals[-1] + PERIOD * error) >= 0.5  # the candidate output is beyond the limit
 
 
 def test_distribution_splits_equally_without_turning_centre_offset():

@@ -51,7 +51,7 @@ Evaluation order of one tick k (measurement y_k; every one-sample delay is named
     conditional-integration anti-windup; F_mt^ref is limited to the traction budget as well; τ = sat(R F_mt^ref). The integral is discretised by backward Euler
     (I_k = I_{k−1} + T e_k, used at tick k): with the DFOB's one-sample input delay the loop
     C(z) z⁻¹ Q(z) then has its largest closed-loop pole at |z| = 0.91 for Table 3's K_fp = 0.2, K_fi = 500, whereas
-    the forward-Euler integral I_{k−1} gives |z| = 1.13, an unstable force loop (``tests/test_position.py``).
+    the forward-Euler integral I_{k−1} gives |z| = 1.13, an unstable force loop (``tests/test_observers.py``).
     The motor DOB's estimate is *not* added to τ by default (``dob_compensation = 0``; Section IV-C says the DOB
     compensates the crawler motors' disturbances, Fig. 5 does not show where): the force PI already outputs the
     motor force against the ground, and with the small nominal inertia J_mn the estimate τ̂^dis is nearly the
@@ -191,6 +191,17 @@ def fuse_velocity(previous_velocity, previous_bias, source_velocity, accel_x, cu
     return predicted + period * 2.0 * cutoff * innovation, previous_bias - period * cutoff**2 * innovation
 
 
+def force_pi_step(integral, error, gain_p, gain_i, force_limit, period, clip: Gradients = EXACT):
+    """(F_mt^ref, I_k) of the PI force control (eqs. 35–36, step 12 of the module docstring): the backward-Euler
+    integral I_k = I_{k−1} + T e_k, F = sat_{±limit}(K_fp e_k + K_fi I_k), and conditional integration (the integral
+    is held while the output saturates in the error's direction). ``clip``: the "force_clip" treatment."""
+    candidate = integral + period * error
+    unsaturated = gain_p * error + gain_i * candidate
+    force = clip.clip(unsaturated, -force_limit, force_limit, force_limit)
+    winding_up = (jnp.abs(unsaturated) > force_limit) & (jnp.sign(error) == jnp.sign(unsaturated))
+    return force, jnp.where(winding_up, integral, candidate)
+
+
 def tvnn_features(motor_velocity, accel_x, dob_estimate):
     """(5,) the TVNN input vector in the order of :data:`jaxtrack.observers.tvnn.FEATURES`."""
     return jnp.concatenate([motor_velocity, jnp.reshape(accel_x, (1,)), dob_estimate])
@@ -326,13 +337,11 @@ class PositionController:
         realisable = budget.clip(p.traction_limit / jnp.maximum(largest, 1e-9), 0.0, 1.0)
         force_reference = realisable * force_reference
         # 12. PI force control (eqs. 35–36)
-        force_error = force_reference - force_estimate
-        candidate_integral = state.force_integral + period * force_error
-        unsaturated = p.force_p * force_error + p.force_i * candidate_integral
         force_limit = jnp.minimum(p.torque_limit / p.sprocket_radius, p.traction_limit)
-        motor_force = treat("force_clip").clip(unsaturated, -force_limit, force_limit, force_limit)
-        winding_up = (jnp.abs(unsaturated) > force_limit) & (jnp.sign(force_error) == jnp.sign(unsaturated))
-        force_integral = jnp.where(winding_up, state.force_integral, candidate_integral)
+        motor_force, force_integral = force_pi_step(
+            state.force_integral, force_reference - force_estimate, p.force_p, p.force_i, force_limit, period,
+            treat("force_clip"),
+        )
         torque = treat("torque_clip").clip(
             motor_force * p.sprocket_radius + p.dob_compensation * dob_estimate, -p.torque_limit, p.torque_limit,
             p.torque_limit,

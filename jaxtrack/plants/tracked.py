@@ -27,7 +27,13 @@ Slip ratio. λ = (v − v_g)/v is singular at v = 0 and changes meaning on rever
 (Wong's driving/skidding definitions joined, with the floor ε = ``slip_velocity_floor``) keeps |λ| ≤ 1 when both
 speeds have the same sign; when they have opposite signs the track slides fully and λ is clipped to ±1. With this
 choice λ is C¹ across λ = 0 and non-decreasing in the crawler speed, so the implicit crawler residual below is
-strictly increasing and its root unique.
+strictly increasing and its root unique. What it gives up: the kinematic shear displacement of a track point,
+j = x (v − v_g)/v (the time x/v it has spent in contact times the sliding speed; the paper's eq. 4 writes
+λ = 1 − v_g/v), is read as λ x with λ = (v − v_g)/v_g while the track skids (|v_g| > |v|), i.e. smaller by the
+factor |v|/|v_g| = 1 + λ: at the circle experiment's inner-crawler skid of λ ≈ −0.24 the traction argument is
+24 % low (the force less so, as f saturates). The kinematic form is unbounded as v → 0 (a locked track slides
+fully) and decreasing in v across v = 0, which this solver's bracket and monotone Newton start rely on not being;
+the joined form is the one kept here (and by its tests), the difference documented rather than changed.
 
 Skid steering (lateral force F_y and turning-resistance moment M_z). Wong's simple kinetic model
 (Theory of Ground Vehicles, ch. 7): the lateral resistance is distributed uniformly along both contact patches,
