@@ -71,10 +71,11 @@ The scheme is first order; ``tests/test_tracked_plant.py`` shows its convergence
 
 Values the paper does not give (Table 2 gives m, W, J_m, R): J_v = m (L² + W²)/12 for a uniform plate of the
 contact footprint; L = 0.25 m (REFERENCE §1: 0.2–0.3 m for a ~5 kg robot); torque limit 1.0 N m at the sprocket
-(F_mt ≤ 20 N per crawler, above the traction limit N μ ≈ 16 N on concrete, so traction, not the motor, limits);
-stall torque 3 N m and no-load crawler speed 1.5 m/s for the voltage-limited torque–speed line (a 12 V gear motor
-with K_t = 0.0134 N m/A, Table 2, geared about 1:25: no-load 895 rad/s at the motor, 36 rad/s at the sprocket),
-so the line only binds above 1 m/s, five times the experiments' cruise speed;
+(F_mt ≤ 20 N per crawler: above the traction limit N μ of carpet and firm sand, 15.6 N, and loose sand, 13.0 N,
+so traction limits there; on concrete, 20.8 N, the motor binds first, just); stall torque 3 N m and no-load crawler
+speed 1.5 m/s for the voltage-limited torque–speed line (a 12 V gear motor with K_t = 0.0134 N m/A, Table 2:
+no-load 895 rad/s at the motor, so geared about 1:30 for 30 rad/s at the 0.05 m sprocket), so the line only binds
+above 1 m/s, five times the experiments' cruise speed;
 surface coefficients μ, K, μ_t, f_r from :data:`jaxtrack.terrain.SURFACES`.
 """
 
