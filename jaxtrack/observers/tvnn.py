@@ -17,6 +17,7 @@ from typing import NamedTuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 FEATURES = ("motor_velocity_right", "motor_velocity_left", "accel_x", "dob_right", "dob_left")
 HIDDEN_UNITS = 15
@@ -73,7 +74,7 @@ def symmetric_layers(params: TVNNParams):
     weights, biases = layers["hidden"]["kernel"], layers["hidden"]["bias"]
     scaled = weights / params.input_scale[:, None]
     offset = biases - (params.input_mean / params.input_scale) @ weights
-    mirrored = scaled[jnp.asarray(_MIRROR)]
+    mirrored = scaled[np.asarray(_MIRROR)]  # a NumPy index: the leaves may be NumPy constants (jaxtrack sweep)
     kernel = jnp.concatenate([scaled, mirrored, -scaled, -mirrored], axis=1)
     output = 0.25 * params.output_scale * layers["output"]["kernel"][:, 0]
     return kernel, jnp.tile(offset, 4), jnp.concatenate([output, output, -output, -output])
