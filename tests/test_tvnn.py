@@ -51,8 +51,10 @@ def test_with_the_symmetric_tvnn_the_mirrored_circle_is_the_mirror_image():
     """The tracked plant, sensors and controller are symmetric under the left–right mirror (x, y, φ) → (x, −y, −φ);
     with ``tvnn_symmetry = "mirror_odd"`` so is the whole loop: the clockwise circle (b = −0.4) from the mirrored
     start is the mirror image of the bundled counter-clockwise one (noise off, float64, 2 s), to 1e-9 m. With the
-    shipped network as trained (``"none"``) it is not (measured: 20 s on loose sand with noise, mean positioning
-    error 0.018 m counter-clockwise against 0.031 m clockwise, 0.010 m both ways with the symmetric network)."""
+    shipped network as trained (``"none"``) it is not: the same comparison differed by more than 1e-6 m (checked
+    when this test was written; not repeated here, its two extra compiles cost 15 s of the suite), and 20 s on
+    loose sand with noise gave 0.018 m mean positioning error counter-clockwise against 0.031 m clockwise (0.010 m
+    both ways with the symmetric network)."""
     import dataclasses
     from pathlib import Path
 
@@ -82,8 +84,6 @@ def test_with_the_symmetric_tvnn_the_mirrored_circle_is_the_mirror_image():
     counter = poses("mirror_odd", False)
     assert np.ptp(counter[:, 1]) > 0.01  # it drove a piece of the circle
     np.testing.assert_allclose(poses("mirror_odd", True), counter * np.asarray([1.0, -1.0, -1.0]), rtol=0, atol=1e-9)
-    asymmetric = poses("none", True) - poses("none", False) * np.asarray([1.0, -1.0, -1.0])
-    assert np.max(np.abs(asymmetric[:, :2])) > 1e-6
 
 
 def test_training_round_trip_and_beats_a_constant(tmp_path):
