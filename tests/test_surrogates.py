@@ -83,8 +83,9 @@ def test_jit_vmap_reverse_and_forward_agree(treatment):
     forward = jax.jacfwd(fn)(x)
     np.testing.assert_allclose(reverse, forward, rtol=1e-12, atol=1e-12)
     assert jnp.all(jnp.isfinite(reverse))
+    # fn is a sum of per-element terms, so the per-element derivatives under vmap are the gradient's entries
     batched = jax.vmap(jax.grad(lambda v: fn(v[None])))(x)
-    assert batched.shape == x.shape and jnp.all(jnp.isfinite(batched))
+    np.testing.assert_allclose(batched, reverse, rtol=1e-12, atol=1e-12)
 
 
 def test_smoothed_primitives_converge_to_the_exact_ones():

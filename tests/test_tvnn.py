@@ -93,13 +93,15 @@ def test_training_round_trip_and_beats_a_constant(tmp_path):
         "validation_fraction = 0.25\n[output]\ncheckpoint = \"net\"\n"
     )
     report = train_tvnn.run(str(config), log=lambda *_: None)
-    # Better than predicting the mean speed (RMSE = std of the target) on held-out rollouts.
-    assert report["validation_rmse"] < 0.5 * report["validation_mean_abs_speed"] + 1e-9
+    # Better than the best constant (RMSE = std of the target) on held-out rollouts. (Not better than the encoder
+    # estimate: 300 steps on these 12 low-slip rollouts give 0.034 against 0.005 m/s; the shipped networks'
+    # comparison is in the README.)
+    assert report["validation_rmse"] < 0.5 * report["validation_constant_rmse"]
+    # The checkpoint holds the fitted network: its outputs on the report's probe inputs, bitwise.
     loaded = tvnn.load(tmp_path / "net", dtype=jnp.float32)
     assert (tmp_path / "net" / "tvnn.json").exists()
-    x = jnp.ones(5, jnp.float32)
-    again = tvnn.load(tmp_path / "net", dtype=jnp.float32)
-    assert float(tvnn.apply(loaded, x)) == float(tvnn.apply(again, x))
+    outputs = tvnn.apply(loaded, jnp.asarray(report["probe_features"], jnp.float32))
+    assert [float(v) for v in np.asarray(outputs)] == report["probe_outputs"]
 
 
 def test_missing_checkpoint_is_a_one_line_error(tmp_path):

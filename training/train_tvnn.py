@@ -126,6 +126,11 @@ def fit(features, targets, fit_config: dict, rollouts: int, log=print):
         "validation_rmse": rmse(valid_x, valid_y),
         "validation_naive_rmse": float(np.sqrt(np.mean((naive(valid_x) - valid_y) ** 2))) if len(valid_y) else None,
         "validation_mean_abs_speed": float(np.mean(np.abs(valid_y))) if len(valid_y) else None,
+        # RMSE of the best constant on the validation set (its own mean): what a network must beat to carry information
+        "validation_constant_rmse": float(np.std(valid_y)) if len(valid_y) else None,
+        # a few training inputs and the fitted network's outputs, so that a loaded checkpoint can be checked
+        "probe_features": np.asarray(train_x[:4], np.float64).tolist(),
+        "probe_outputs": [float(v) for v in np.asarray(tvnn.apply(params, train_x[:4]))],
         "samples": int(features.shape[0]),
         "fit_seconds": time.perf_counter() - start,
     }
