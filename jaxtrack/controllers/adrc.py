@@ -84,7 +84,11 @@ ratio ≈ 0.01–0.02; so the paper's *gains* do not carry over to a simulated p
 **Evaluation order in** :func:`step` (sample k): (1) e1, e2 from the TD state v_k and the ESO state z_k;
 (2) NLSEF → u0_k; (3) u_k = sat((u0_k − ẑ_k)/b0); (4) ESO update z_{k+1} from z_k, y_k and the applied u_k;
 (5) TD update v_{k+1} from v_k and r_k. So y_k reaches the control at k + 1 (through z_{k+1}, a one-step
-prediction), and r_k reaches v2 at k + 1 and v1 at k + 2 (forward Euler).
+prediction), and r_k reaches v2 at k + 1 and v1 at k + 2 (forward Euler). This is Han's discrete ESO (a predictor:
+z_{k+1} from z_k, y_k, u_k; Han 2009, Section IV); the "current estimator" discretisation of Miklosovic, Radke and
+Gao (2006), which corrects z with y_k before the control of sample k is computed, would remove that sample of
+delay. With the PDW's force sensor averaging over the previous period, the measured force reaches VFC's control two
+periods after it acted; the default gains are sized with that delay in the loop (``jaxtrack.controllers.pdw``).
 
 **Non-smooth points** (gradients are those of ``jnp.where``/``sign``/``clip``): fal at |e| = δ (slope jumps from
 δ^(α−1) to α δ^(α−1)); fal is linear through e = 0 and uses the double-``where`` trick, so its gradient is finite

@@ -50,7 +50,9 @@ paper's fal shape (α1 = 0.75, ε1 = 2h) and k_P = 10, k_I = 1 (k_D unused at or
 ±0.8 rad on the corrections, and input gains b0 from the wheel model at the operating point (module constants
 below; the gains were then chosen by a small closed-loop scan on HIT-LSS1 flat and LETE sand 10° up). The paper's set is selectable: ``eso_gains_kind="paper", nlsef_form="as_printed",
 order=2, nlsef_gains="paper"`` (with this module's b0, which the paper does not give; expect the limit cycle and
-the instability that :mod:`jaxtrack.controllers.adrc` documents).
+the instability that :mod:`jaxtrack.controllers.adrc` documents). Those b0 are the order-1 input gains [N/s per
+rad/s, N/s per rad]; the order-2 model ÿ = f + b0 u would need N/s² per unit, which nothing in the paper fixes, so
+the preset reuses the order-1 values as they are.
 
 Evaluation order in :func:`vfc_step` (tick k): body reference and IKC feedforward at t_k; both ADRC loops on the
 measurement of tick k (the sensor's force averaged over the previous period); commands applied over
