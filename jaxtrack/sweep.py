@@ -1430,6 +1430,9 @@ def replay(sweep_dir, index: int, out_dir, *, figures: bool | None = None, log=p
     if not stored.exists():
         raise JaxtrackError(f"SWEEP_DIR {str(sweep_dir)!r}: no sweep.toml (not a jaxtrack sweep directory)")
     cfg, expected, inputs, versions = read_stored(stored)
+    rollouts = cfg.sweep["rollouts"]
+    if not 0 <= index < rollouts:  # before the (slow) build of the sweep's loop
+        raise JaxtrackError(f"INDEX {index}: outside the sweep's rollouts 0..{rollouts - 1}")
     sw = Sweep(cfg, log=log)
     if sw.experiment_sha256 != expected:
         raise JaxtrackError(f"{cfg.sweep['experiment']}: the experiment config changed since the sweep (sha256 "
@@ -1443,8 +1446,6 @@ def replay(sweep_dir, index: int, out_dir, *, figures: bool | None = None, log=p
     if versions != sw.versions:
         log("  note: the sweep was run with " + ", ".join(f"{k} {v}" for k, v in versions.items())
             + "; this build's rounding may move the row (module docstring, Reproducibility)")
-    if not 0 <= index < sw.rollouts:
-        raise JaxtrackError(f"INDEX {index}: outside the sweep's rollouts 0..{sw.rollouts - 1}")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as error:

@@ -566,6 +566,20 @@ def test_corrupt_sweep_toml_is_one_line_naming_it(workspace, reference, tmp_path
         assert len(message.splitlines()) == 1 and message.startswith(f"jaxtrack: error: {stored}: malformed TOML")
 
 
+def test_replay_index_outside_the_sweep_is_one_line_before_any_build(reference, tmp_path, capsys, monkeypatch):
+    """INDEX is checked against sweep.toml's rollouts before the sweep's loop is built (which takes seconds)."""
+    def no_build(*args, **kwargs):
+        raise AssertionError("the sweep was built before INDEX was checked")
+
+    monkeypatch.setattr(sweep_lib, "Sweep", no_build)
+    rollouts = _table(reference)["index"].size
+    for index in (rollouts, 10**6):
+        assert cli.main(["replay", str(reference), str(index), "--out", str(tmp_path / "replay")]) == 2
+        message = capsys.readouterr().err.strip()
+        assert message == f"jaxtrack: error: INDEX {index}: outside the sweep's rollouts 0..{rollouts - 1}"
+    assert not (tmp_path / "replay").exists()
+
+
 # An undefined metric (NaN, e.g. a correlation of a constant signal) in a replayed rollout.
 NAN_METRIC_DRIVER = """
 import sys
