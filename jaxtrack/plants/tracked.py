@@ -43,7 +43,12 @@ that gradients exist:
 
     F_y = −q ∫ tanh((v_y + φ̇ ξ)/v_s) dξ,   M_z = −q ∫ ξ tanh((v_y + φ̇ ξ)/v_s) dξ,
 
-evaluated by Gauss–Legendre quadrature (``LATERAL_QUADRATURE_NODES`` nodes). As v_s → 0 and v_y = 0 this gives
+evaluated by Gauss–Legendre quadrature (``LATERAL_QUADRATURE_NODES`` nodes). Its accuracy depends on how steep the
+integrand's sign change is across the patch, |φ̇| L / v_s: measured against SciPy's adaptive ``quad`` over
+v_y ∈ [0, 0.05] m/s (L = 0.25 m, v_s = 0.01 m/s; error relative to ∫|integrand|), 8 nodes give 2.5e-3 at
+|φ̇| = 0.314 rad/s (the bundled experiments' turn rate), 6.4e-2 at 1 rad/s and 1.3e-1 at 3 rad/s; 16 nodes
+4.9e-6, 8.5e-3 and 4.8e-2; 32 nodes 1.3e-11, 1.4e-4 and 1.1e-2. For fast pivot turns raise the node count (each
+8 nodes cost about 9 % of the circle loop's time) or v_s. As v_s → 0 and v_y = 0 this gives
 M_z = −μ_t m g L/4 sign(φ̇), Wong's turning-resistance moment. Motion resistance R_i = f_r N_i tanh(v_g,i / v_s).
 Normal loads N_i = m g / 2 (flat ground, centre of gravity on the centreline). Motor torques are limited by
 the current limit ± ``torque_limit`` and by the DC motor's voltage-limited torque–speed lines (back-EMF), so that a
