@@ -128,6 +128,8 @@ TRACKED_SCHEMA: dict[str, dict[str, Field]] = {
         "gravity": _f(9.81, "m/s^2", 0.0, 100.0, "g"),
         "slip_velocity_floor": _f(0.01, "m/s", 1e-6, 1.0, "floor of the slip-ratio denominator"),
         "sliding_velocity_scale": _f(0.01, "m/s", 1e-6, 1.0, "tanh regularisation of Coulomb signs"),
+        "lateral_quadrature_nodes": Field("int", 8, "", 2, 256, None, "Gauss-Legendre nodes of the skid resistance "
+                                          "(8: 0.25 % at 0.3 rad/s turns, 6 % at 1 rad/s; 32: 1e-4 at 1 rad/s)"),
     },
     "terrain": {
         "surface": Field("str", "loose_sand", choices=tuple(sorted(SURFACES)), help="ground preset"),
@@ -348,7 +350,7 @@ SCHEMA = schema("crawler_velocity")
 
 STATIC_SECTIONS = ("experiment", "output")
 STATIC_KEYS = ("controller.kind", "controller.observer_method", "controller.tvnn_symmetry", "trajectory.start_at_command",
-               "trajectory.name")
+               "trajectory.name", "vehicle.lateral_quadrature_nodes")
 
 
 def _schema_field(section: str, key: str, table: dict) -> Field:

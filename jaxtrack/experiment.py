@@ -63,7 +63,8 @@ def ground_coefficients(resolved: dict) -> dict:
 
 def _plant_and_sensors(resolved: dict):
     dtype = _dtype(resolved)
-    vehicle = {k: v for k, v in resolved["vehicle"].items() if v is not None}
+    static = ("lateral_quadrature_nodes",)  # the plant component's, not a parameter leaf (_tracked_loop)
+    vehicle = {k: v for k, v in resolved["vehicle"].items() if v is not None and k not in static}
     plant_params = tracked.default_params(resolved["terrain"]["surface"], dtype, **vehicle,
                                           **ground_coefficients(resolved))
     if resolved["vehicle"]["yaw_inertia"] is None:
@@ -74,10 +75,10 @@ def _plant_and_sensors(resolved: dict):
     return plant_params, sensor_params
 
 
-def _tracked_loop(controller, exp: dict) -> engine.ClosedLoop:
+def _tracked_loop(controller, exp: dict, vehicle: dict) -> engine.ClosedLoop:
     """The tracked vehicle and its sensors closed by ``controller`` at the experiment's rates."""
     return engine.ClosedLoop(
-        tracked.TrackedVehicle(),
+        tracked.TrackedVehicle(lateral_quadrature_nodes=int(vehicle["lateral_quadrature_nodes"])),
         sensors.TrackedSensors(),
         controller,
         control_period=float(exp["control_period"]),
@@ -119,7 +120,7 @@ def build_variant(resolved: dict, config_dir: Path | None = None, variant: str |
         **resolved["reference"],
     )
     crawler_velocity.validate_params(controller_params)
-    loop = _tracked_loop(crawler_velocity.CrawlerVelocityController(), exp)
+    loop = _tracked_loop(crawler_velocity.CrawlerVelocityController(), exp, vehicle)
     init = resolved["initial"]
     initial_state = tracked.rest_state((init["x"], init["y"], init["phi"]), dtype)
     return Built(loop, engine.LoopParams(plant_params, sensor_params, controller_params), initial_state, _num_steps(exp))
@@ -249,7 +250,7 @@ def _build_position(resolved: dict, config_dir: Path) -> Built:
                                        calibration_samples=sensors_cfg["gyro_calibration_samples"], dtype=dtype),
     )
     loop = _tracked_loop(position.PositionController(observer_method=ctrl["observer_method"], initial_pose=pose,
-                                                     tvnn_symmetry=ctrl["tvnn_symmetry"]), exp)
+                                                     tvnn_symmetry=ctrl["tvnn_symmetry"]), exp, resolved["vehicle"])
     initial_state = tracked.rest_state(pose, dtype)
     return Built(loop, engine.LoopParams(plant_params, sensor_params, controller_params), initial_state, _num_steps(exp))
 

@@ -31,6 +31,8 @@ def _main(capsys, *argv):
         ("terrain.surface=ice", "terrain.surface"),
         ("controller.tvnn_checkpoint=/nonexistent/tvnn", "controller.tvnn_checkpoint"),
         ("controller.velocity_fusion_cutoff=300", "controller.velocity_fusion_cutoff"),  # unstable at T = 3 ms
+        ("vehicle.lateral_quadrature_nodes=1", "vehicle.lateral_quadrature_nodes"),
+        ("variants.itc.vehicle.lateral_quadrature_nodes=16", "vehicle.lateral_quadrature_nodes"),  # static
     ],
 )
 def test_bad_position_input_is_one_line_error(tmp_path, capsys, override, named):

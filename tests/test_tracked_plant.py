@@ -4,6 +4,7 @@ validation. Float64 throughout (conftest) unless a test says float32.
 """
 
 import functools
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -720,3 +721,36 @@ def test_crawler_newton_stops_where_the_residual_is_flat(monkeypatch):
     bounds = float(params.torque_limit / params.sprocket_radius) + 0.5 * float(params.mass * params.gravity) * friction
     band = 2.0 * (np.abs(speed) + dt * bounds[:, None] / crawler_mass) * np.finfo(np.float32).eps
     assert np.all(np.abs(jax_speed - solve_jax(16, F64)) <= band)
+
+
+@pytest.mark.parametrize("yaw_rate", [0.314, 1.0])
+def test_skid_resistance_quadrature_against_adaptive_integration(yaw_rate):
+    """F_y and M_z of the kinetic skid model against SciPy's adaptive quad of the same integrals (float64), error
+    relative to the integral of |integrand| (the force scale): within the module docstring's measured accuracy for
+    8 and 32 Gauss–Legendre nodes (8: 2.5e-3 at 0.314 rad/s, 6.4e-2 at 1 rad/s; 32: 1.3e-11, 1.4e-4), and the
+    node count threads from the config to the plant component."""
+    from scipy.integrate import quad
+
+    from jaxtrack import config, experiment
+
+    params = tracked.default_params("loose_sand", jnp.float64)
+    half = 0.5 * float(params.contact_length)
+    scale = float(params.lateral_friction * params.mass * params.gravity / params.contact_length)
+    v_s = float(params.sliding_velocity_scale)
+    bounds = {8: {0.314: 2.5e-3, 1.0: 6.4e-2}, 32: {0.314: 1e-10, 1.0: 1.4e-4}}
+    for lateral_speed in np.linspace(0.0, 0.05, 6):
+        crossing = [-lateral_speed / yaw_rate] if lateral_speed / yaw_rate < half else None
+        for weight_power, index in ((0, 0), (1, 1)):
+            def integrand(xi, power=weight_power, v_y=lateral_speed):
+                return xi**power * np.tanh((v_y + yaw_rate * xi) / v_s)
+
+            exact = -scale * quad(integrand, -half, half, points=crossing, limit=400)[0]
+            magnitude = scale * quad(lambda xi: abs(integrand(xi)), -half, half, points=crossing, limit=400)[0]
+            for nodes, bound in bounds.items():
+                value = tracked.skid_resistance(params, jnp.asarray([0.1, lateral_speed, yaw_rate]), nodes)[index]
+                assert abs(float(value) - exact) <= bound[yaw_rate] * magnitude, (nodes, lateral_speed, index)
+    circle = Path(__file__).resolve().parent.parent / "experiments" / "circle.toml"
+    cfg = config.load(circle, ["vehicle.lateral_quadrature_nodes=32"])
+    name = next(iter(cfg.variants))
+    built = experiment.build_variant(cfg.variants[name], experiment.config_directory(cfg), name)
+    assert built.loop.plant.lateral_quadrature_nodes == 32

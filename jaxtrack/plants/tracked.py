@@ -47,8 +47,11 @@ evaluated by Gauss–Legendre quadrature (``LATERAL_QUADRATURE_NODES`` nodes). I
 integrand's sign change is across the patch, |φ̇| L / v_s: measured against SciPy's adaptive ``quad`` over
 v_y ∈ [0, 0.05] m/s (L = 0.25 m, v_s = 0.01 m/s; error relative to ∫|integrand|), 8 nodes give 2.5e-3 at
 |φ̇| = 0.314 rad/s (the bundled experiments' turn rate), 6.4e-2 at 1 rad/s and 1.3e-1 at 3 rad/s; 16 nodes
-4.9e-6, 8.5e-3 and 4.8e-2; 32 nodes 1.3e-11, 1.4e-4 and 1.1e-2. For fast pivot turns raise the node count (each
-8 nodes cost about 9 % of the circle loop's time) or v_s. As v_s → 0 and v_y = 0 this gives
+4.9e-6, 8.5e-3 and 4.8e-2; 32 nodes 1.3e-11, 1.4e-4 and 1.1e-2. For fast pivot turns raise the node count
+(``vehicle.lateral_quadrature_nodes``, :class:`TrackedVehicle`; each 8 nodes cost about 9 % of the circle loop's
+time) or v_s. In closed loop the position controller absorbs most of the error: ``turning.toml``'s ITC variant at
+1 rad/s instead of π/10 has heading RMSE 0.2215 rad with 8 nodes against 0.2193 rad with 32 (0.2090 / 0.2088 at
+π/10; 2026-12-24). As v_s → 0 and v_y = 0 this gives
 M_z = −μ_t m g L/4 sign(φ̇), Wong's turning-resistance moment. Motion resistance R_i = f_r N_i tanh(v_g,i / v_s).
 Normal loads N_i = m g / 2 (flat ground, centre of gravity on the centreline). Motor torques are limited by
 the current limit ± ``torque_limit`` and by the DC motor's voltage-limited torque–speed lines (back-EMF), so that a
@@ -106,6 +109,14 @@ NEWTON_UNROLL = 2  # Newton iterations per loop trip (fewer loop-carried copies;
 NEWTON_TOLERANCE_ULPS = 4  # an element stops after a Newton step of at most this many ulps of max(|v⁺|, ε)
 NEWTON_BAND_ULPS = 1  # ... or once its bracket is within this many ulps of the residual's rounding band (see _newton)
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(LATERAL_QUADRATURE_NODES)
+
+
+@functools.lru_cache(maxsize=None)
+def _gauss_legendre(nodes: int):
+    """(nodes, weights) of the ``nodes``-point Gauss–Legendre rule on [−1, 1] (NumPy float64, cached)."""
+    if nodes == LATERAL_QUADRATURE_NODES:
+        return _GL_NODES, _GL_WEIGHTS
+    return np.polynomial.legendre.leggauss(nodes)
 
 
 class TrackedParams(NamedTuple):
@@ -291,15 +302,16 @@ def driving_forces(params: TrackedParams, crawler_speed, ground_speed):
     return force, slip
 
 
-def skid_resistance(params: TrackedParams, body_velocity):
-    """Lateral force F_y [N] and turning-resistance moment M_z [N m] of the simple kinetic skid model."""
+def skid_resistance(params: TrackedParams, body_velocity, nodes: int = LATERAL_QUADRATURE_NODES):
+    """Lateral force F_y [N] and turning-resistance moment M_z [N m] of the simple kinetic skid model, by
+    ``nodes``-point Gauss–Legendre quadrature (static; its accuracy against the turn rate: module docstring)."""
     half_length = 0.5 * params.contact_length
     load_per_length = params.lateral_friction * params.mass * params.gravity / params.contact_length
     lateral_force = jnp.zeros_like(body_velocity[1])
     moment = jnp.zeros_like(body_velocity[1])
     # The quadrature is unrolled over its (static) nodes: scalar terms vectorise along the batch under vmap, while
     # a (nodes,)-shaped reduction becomes a small library call per vehicle on XLA:CPU (measured 1.4x slower).
-    for node, weight in zip(_GL_NODES, _GL_WEIGHTS):
+    for node, weight in zip(*_gauss_legendre(int(nodes))):
         position = half_length * float(node)
         sliding = jnp.tanh((body_velocity[1] + body_velocity[2] * position) / params.sliding_velocity_scale)
         lateral_force = lateral_force + float(weight) * sliding
@@ -318,14 +330,14 @@ def motor_force(params: TrackedParams, torque, crawler_speed):
     return jnp.minimum(jnp.maximum(torque, lower), upper) / params.sprocket_radius
 
 
-def body_acceleration(params: TrackedParams, body_velocity, crawler_speed):
+def body_acceleration(params: TrackedParams, body_velocity, crawler_speed, nodes: int = LATERAL_QUADRATURE_NODES):
     """(3,) [m/s², m/s², rad/s²] (v̇_x, v̇_y, φ̈) of eqs. (5)–(7) with the rotating-frame terms."""
     ground_speed = crawler_ground_speed(params, body_velocity)
     force, _ = driving_forces(params, crawler_speed, ground_speed)
-    return _body_acceleration_under_force(params, body_velocity, force)
+    return _body_acceleration_under_force(params, body_velocity, force, nodes)
 
 
-def _body_acceleration_under_force(params: TrackedParams, body_velocity, force):
+def _body_acceleration_under_force(params: TrackedParams, body_velocity, force, nodes: int = LATERAL_QUADRATURE_NODES):
     """(3,) body accelerations of eqs. (5)–(7) under given driving forces (2,) [N] (the stepper's reaction force)."""
     # Per crawler in scalars (no (2,) arrays: under vmap they would be (B, 2), vectorised along the 2-long axis).
     v_x, v_y, yaw_rate = body_velocity[0], body_velocity[1], body_velocity[2]
@@ -335,7 +347,7 @@ def _body_acceleration_under_force(params: TrackedParams, body_velocity, force):
         force[i] - resistance_scale * jnp.tanh((v_x + sign * half_tread * yaw_rate) / params.sliding_velocity_scale)
         for i, sign in enumerate((1.0, -1.0))
     ]
-    lateral_force, moment = skid_resistance(params, body_velocity)
+    lateral_force, moment = skid_resistance(params, body_velocity, nodes)
     return jnp.stack(
         [
             (net[0] + net[1]) / params.mass + v_y * yaw_rate,
@@ -350,13 +362,15 @@ def crawler_mass(params: TrackedParams):
     return params.motor_inertia / params.sprocket_radius**2
 
 
-def state_derivative(params: TrackedParams, state: TrackedState, torque) -> TrackedState:
+def state_derivative(params: TrackedParams, state: TrackedState, torque,
+                     nodes: int = LATERAL_QUADRATURE_NODES) -> TrackedState:
     """Continuous-time dynamics dstate/dt = f(params, state, τ) of eqs. (1)–(9) (module docstring).
 
     Args:
       params: :class:`TrackedParams`.
       state: :class:`TrackedState`.
       torque: (2,) [N m] commanded sprocket torques (τ_r, τ_l), limited as :func:`motor_force` says.
+      nodes: Gauss–Legendre nodes of the skid-resistance quadrature (static).
 
     Returns:
       :class:`TrackedState` of time derivatives (same structure and units per second).
@@ -369,7 +383,7 @@ def state_derivative(params: TrackedParams, state: TrackedState, torque) -> Trac
     crawler_acceleration = (motor_force(params, torque, state.crawler_speed) - force) / crawler_mass(params)
     return TrackedState(
         pose=pose_rate,
-        body_velocity=body_acceleration(params, state.body_velocity, state.crawler_speed),
+        body_velocity=body_acceleration(params, state.body_velocity, state.crawler_speed, nodes),
         crawler_speed=crawler_acceleration,
         sprocket_angle=state.crawler_speed / params.sprocket_radius,
     )
@@ -673,7 +687,8 @@ def _newton(problems, starts, scale):
     return tuple(carry[0] for carry in carries)
 
 
-def step(params: TrackedParams, state: TrackedState, torque, dt) -> tuple[TrackedState, TrackedOutput]:
+def step(params: TrackedParams, state: TrackedState, torque, dt,
+         nodes: int = LATERAL_QUADRATURE_NODES) -> tuple[TrackedState, TrackedOutput]:
     """Advance one vehicle by one plant sub-step of ``dt`` [s] under zero-order-hold torques (2,) [N m].
 
     The scheme (module docstring): implicit crawler speeds, linearly implicit body velocities, pose at the
@@ -695,7 +710,7 @@ def step(params: TrackedParams, state: TrackedState, torque, dt) -> tuple[Tracke
     # The body receives exactly the driving force the crawler solve balanced (action = reaction within the step);
     # re-evaluating F_dr at the new body velocity instead would create a momentum error of (∂F/∂v_g) a h per step.
     def acceleration(*components):
-        accel = _body_acceleration_under_force(params, jnp.stack(components), forces)
+        accel = _body_acceleration_under_force(params, jnp.stack(components), forces, nodes)
         return accel[0], accel[1], accel[2]
 
     velocity = tuple(state.body_velocity[i] for i in range(3))
@@ -723,7 +738,7 @@ def step(params: TrackedParams, state: TrackedState, torque, dt) -> tuple[Tracke
     specific_force = jnp.stack(
         [(v_x - velocity[0]) / dt - v_y * yaw_rate, (v_y - velocity[1]) / dt + v_x * yaw_rate]
     )
-    lateral_force, _ = skid_resistance(params, new_velocity)
+    lateral_force, _ = skid_resistance(params, new_velocity, nodes)
     output = TrackedOutput(specific_force, driving_force, applied_force, slip, lateral_force)
     return TrackedState(pose, new_velocity, crawler_speed, sprocket_angle), output
 
@@ -738,11 +753,17 @@ def zero_output(params: TrackedParams, state: TrackedState) -> TrackedOutput:
 
 @dataclasses.dataclass(frozen=True)
 class TrackedVehicle:
-    """The tracked-vehicle plant as an engine component (no numeric state: parameters are passed to each call)."""
+    """The tracked-vehicle plant as an engine component (no numeric state: parameters are passed to each call).
+
+    Attributes (static): lateral_quadrature_nodes: Gauss–Legendre nodes of the skid resistance (module docstring:
+    8 are accurate to 0.25 % at 0.3 rad/s turns, 32 to 1e-4 at 1 rad/s; config ``vehicle.lateral_quadrature_nodes``).
+    """
+
+    lateral_quadrature_nodes: int = LATERAL_QUADRATURE_NODES
 
     def step(self, params: TrackedParams, state: TrackedState, control, dt):
         """:func:`step`; ``control`` is (2,) [N m] sprocket torques."""
-        return step(params, state, control, dt)
+        return step(params, state, control, dt, self.lateral_quadrature_nodes)
 
     def zero_output(self, params: TrackedParams, state: TrackedState) -> TrackedOutput:
         """:func:`zero_output`."""
