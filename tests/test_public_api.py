@@ -23,5 +23,7 @@ def test_core_signatures():
     assert list(inspect.signature(jaxtrack.track_traction).parameters) == [
         "slip", "normal_force", "mu", "shear_modulus", "contact_length"
     ]
-    assert list(inspect.signature(jaxtrack.state_derivative).parameters) == ["params", "state", "torque"]
+    signature = inspect.signature(jaxtrack.state_derivative)
+    assert list(signature.parameters) == ["params", "state", "torque", "nodes"]
+    assert signature.parameters["nodes"].default == 8  # optional: the skid-resistance quadrature's node count
     assert "num_steps" in inspect.signature(jaxtrack.rollout).parameters
