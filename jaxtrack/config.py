@@ -300,7 +300,7 @@ KIND_SCHEMAS["position"] = {
                                  "(J^-1 M_n / R, the paper's baseline) or in the consistent order M_n J^-1 / R"),
         "observer_method": _choice("tustin", ("tustin", "backward_euler", "zoh"), "discretisation of DOB/DFOB/WOB"),
         "tvnn_symmetry": _choice("mirror_odd", ("none", "mirror_odd"), "TVNN as trained, or averaged over the plant's "
-                                 "left-right mirror and reversal (observers/tvnn.py apply_symmetric; 4 evaluations)"),
+                                 "left-right mirror and reversal (observers/tvnn.py apply_symmetric)"),
         "velocity_source": _choice("tvnn", ("tvnn", "encoder"), "translational velocity estimate"),
         "tvnn_checkpoint": Field("str", "auto", help="TVNN checkpoint directory (relative to the config file's folder "
                                  "or absolute; 'auto': the shipped network of the terrain.surface preset's ground "

@@ -305,7 +305,8 @@ def json_safe(value):
 
 
 def metrics_json(document: dict) -> str:
-    """The text of a ``metrics.json`` (``jaxtrack run``, ``jaxtrack replay``): :func:`json_safe`, strict JSON."""
+    """The text of a ``metrics.json`` (``jaxtrack run``, ``jaxtrack replay``) or a sweep's ``summary.json``:
+    :func:`json_safe`, strict JSON."""
     return json.dumps(json_safe(document), indent=2, allow_nan=False) + "\n"
 
 
@@ -487,8 +488,9 @@ def run(cfg: config_lib.Config, out_dir: str | Path, *, figures: bool | None = N
         **comparison,
         "runs": runs,
     }
-    document = json_safe(document)
-    (out / "metrics.json").write_text(metrics_json(document))
+    text = metrics_json(document)
+    (out / "metrics.json").write_text(text)
+    document = json.loads(text)  # what was written: non-finite values are null
     (out / "config.toml").write_text(config_lib.to_toml(cfg.as_dict()))
     arrays = {"time": np.asarray(records.time[0]), "variants": np.asarray(names)}
     for i, name in enumerate(names):

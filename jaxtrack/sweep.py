@@ -1189,24 +1189,25 @@ def _key_values(prefix: str) -> dict[str, str]:
         return {}
 
 
+def _publish(key: str, value: str) -> None:
+    """Set ``key`` in the ``jax.distributed`` key-value store, best effort: without a store (an older client, or
+    one process) process 0's wait still ends at ``--merge-timeout`` and sees the chunk files only."""
+    client = _coordination_client()
+    if client is not None:
+        try:
+            client.key_value_set(key, value, allow_overwrite=True)
+        except Exception:  # noqa: BLE001 - best effort, as above
+            pass
+
+
 def report_failure(process: int, message: str) -> None:
     """Tell the other processes that this one stops with the one-line error ``message`` (process 0 then ends its
     wait for the chunk files with that error instead of waiting for chunks that never come)."""
-    client = _coordination_client()
-    if client is not None:
-        try:
-            client.key_value_set(f"{FAILED_KEY}{process}", message, allow_overwrite=True)
-        except Exception:  # noqa: BLE001 - best effort: process 0's wait still ends at --merge-timeout
-            pass
+    _publish(f"{FAILED_KEY}{process}", message)
 
 
 def _report_progress(process: int, done: int) -> None:
-    client = _coordination_client()
-    if client is not None:
-        try:
-            client.key_value_set(f"{PROGRESS_KEY}{process}", str(done), allow_overwrite=True)
-        except Exception:  # noqa: BLE001 - best effort (an older client): process 0 then sees the chunk files only
-            pass
+    _publish(f"{PROGRESS_KEY}{process}", str(done))
 
 
 def _peer_failure(process: int) -> JaxtrackError | None:
@@ -1376,8 +1377,7 @@ def run(cfg: SweepConfig, out_dir, *, resume: bool = False, figures: bool | None
     table = merge(out, sw, wait=processes > 1, log=log, processes=processes, process=process,
                   timeout_s=merge_timeout)
     summary = summarize(table, sw.metric_names, sw.variant)
-    (out / "summary.json").write_text(json.dumps(experiment_lib.json_safe(summary), indent=2, allow_nan=False)
-                                      + "\n")
+    (out / "summary.json").write_text(experiment_lib.metrics_json(summary))
     (out / "provenance.json").write_text(json.dumps({"sweep_sha256": sw.sha256, "processes": processes,
                                                      **provenance()}, indent=2) + "\n")
     if figures if figures is not None else cfg.sweep["figures"]:

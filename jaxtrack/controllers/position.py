@@ -78,6 +78,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxtrack.controllers import distribution
+from jaxtrack.errors import ParameterError
 from jaxtrack.observers import first_order, heading, tvnn
 from jaxtrack.surrogates import ALL_EXACT, EXACT, Gradients, Treatments
 from jaxtrack.trajectories import TrajectoryParams, command
@@ -236,6 +237,10 @@ class PositionController:
     initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gradients: Treatments = ALL_EXACT
     tvnn_symmetry: str = "mirror_odd"
+
+    def __post_init__(self):
+        if self.tvnn_symmetry not in tvnn.SYMMETRIES:
+            raise ParameterError(f"tvnn_symmetry {self.tvnn_symmetry!r}: allowed {', '.join(tvnn.SYMMETRIES)}")
 
     def init(self, params: PositionParams, measurement) -> PositionState:
         dtype = measurement.gyro.dtype

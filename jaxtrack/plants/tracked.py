@@ -108,14 +108,11 @@ CRAWLER_SOLVER_ITERATIONS = 16
 NEWTON_UNROLL = 2  # Newton iterations per loop trip (fewer loop-carried copies; the early exit is tested per trip)
 NEWTON_TOLERANCE_ULPS = 4  # an element stops after a Newton step of at most this many ulps of max(|v⁺|, ε)
 NEWTON_BAND_ULPS = 1  # ... or once its bracket is within this many ulps of the residual's rounding band (see _newton)
-_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(LATERAL_QUADRATURE_NODES)
 
 
 @functools.lru_cache(maxsize=None)
 def _gauss_legendre(nodes: int):
     """(nodes, weights) of the ``nodes``-point Gauss–Legendre rule on [−1, 1] (NumPy float64, cached)."""
-    if nodes == LATERAL_QUADRATURE_NODES:
-        return _GL_NODES, _GL_WEIGHTS
     return np.polynomial.legendre.leggauss(nodes)
 
 
