@@ -15,6 +15,13 @@ term (which the paper leaves to the WOB) are
     F_r = w_r v̇ + (J_v/W) φ̈,   F_l = w_l v̇ − (J_v/W) φ̈,
     w_r = m · sat_[0,1](1/2 − y_ic/W),   w_l = m · sat_[0,1](1/2 + y_ic/W)     (eqs. 21–22)
 
+Eq. (15) writes the distribution as F = (1/R) w J⁻¹ [v̇, φ̈]ᵀ; taken literally, with the J of eq. (13)
+(J⁻¹ = [[1/R, W/(2R)], [1/R, −W/(2R)]]), it gives F_r = w_r (v̇ + (W/2) φ̈)/R², whose terms are in kg/(m s²), not
+newtons, and it has no J_v/W term. We implement eq. (20), which follows from eqs. (5), (18) and (19) (m v̇ = F_r +
+F_l and eq. 18 solved for F_r and F_l give exactly its two terms), and read eq. (15) as the statement that the
+weights w_i act as the crawlers' virtual inertias. Eq. (17) is used as printed, with the estimates the controller
+has (above).
+
 Eqs. (21–22) print the limits as 0 ≤ w_i ≤ 1 on the weights themselves, which have units of mass (m/2 = 2.65 kg at
 y_ic = 0, so the printed bound would clip even the equal split); we read them as bounds on the dimensionless
 fraction, which keeps the equal split at y_ic = 0 (the paper's own statement under eq. 20) and prevents a crawler

@@ -211,7 +211,11 @@ def tvnn_features(motor_velocity, accel_x, dob_estimate):
 def virtual_turning_rate(lateral_disturbance, forward_speed, gain, limit, speed_floor, gradients: Gradients = EXACT):
     """φ̇_vt^ref [rad/s] of eqs. (30–31): sat_{±limit}(K_vt ^vÿ^dis / v̂_x), 1/v̂_x regularised as
     v̂_x / (v̂_x² + ε²) so that it is finite (and odd) through v̂_x = 0; the saturation under ``gradients``
-    (width relative to ``limit``)."""
+    (width relative to ``limit``).
+
+    Eq. (30) prints the numerator as the velocity ^vẏ^dis; we read it as the acceleration ^vÿ^dis of eq. (29), from
+    which eq. (30) is derived by adding the gain K_vt and which the WOB estimates (Fig. 6, eq. 26): a velocity over a
+    velocity would make φ̇_vt^ref dimensionless, not a turning rate, and the WOB has no velocity-dimension output."""
     inverse_speed = forward_speed / (forward_speed**2 + speed_floor**2)
     return gradients.clip(gain * lateral_disturbance * inverse_speed, -limit, limit, limit)
 
