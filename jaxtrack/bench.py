@@ -144,6 +144,7 @@ QUICK_STEPS = 20
 MAX_BATCH = 1 << 20
 MAX_STEPS = 100_000
 CPU_VECTOR_WIDTHS = (0, 256, 512)  # --cpu-vector-width: XLA:CPU preferred SIMD widths in bits (0: XLA default)
+AUTO_WIDTH = "auto"  # --cpu-vector-width auto: each loop's width as jaxtrack compiles it (engine.cpu_vector_width)
 CONTROL_PERIOD = 0.003
 SUBSTEPS = 6
 SURFACE = "loose_sand"
@@ -203,12 +204,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--cpu-vector-width",
-        type=int,
-        choices=CPU_VECTOR_WIDTHS,
-        default=0,
-        help="XLA:CPU's preferred SIMD width in bits for every compiled loop (0: XLA's default, 256 on x86). On the "
-        "project's AVX-512 VM, 512 made the circle loop's forward pass 11-12%% faster at batch 4096, changed it "
-        "within the VM's noise at 64 and 1024, and made the rover loop 42%% slower at 1024",
+        choices=(AUTO_WIDTH,) + tuple(str(w) for w in CPU_VECTOR_WIDTHS),
+        default=AUTO_WIDTH,
+        help="XLA:CPU's preferred SIMD width in bits for every compiled loop. auto (default): each loop's width as "
+        "jaxtrack's own runs compile it (jaxtrack.engine.cpu_vector_width: 512 for the tracked loops on a CPU with "
+        "AVX-512, XLA's default elsewhere; the JAXTRACK_CPU_VECTOR_WIDTH environment variable overrides it); 0: "
+        "XLA's default (256 on x86); 256 or 512: that width for every loop. On the project's Zen 5 VM (2026-12-24), "
+        "512 made the circle loop's forward pass 46%% faster at batch 4096 and the rover loop 30%% slower",
     )
 
 
@@ -225,7 +227,7 @@ class Settings:
     json_path: str | None
     loops: tuple[str, ...] = LOOPS
     long: bool = True
-    cpu_vector_width: int = 0
+    cpu_vector_width: int | str = AUTO_WIDTH
     numpy_max_batch: int = MAX_BATCH
     grad_max_batch: int = MAX_BATCH
 
@@ -282,7 +284,7 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         json_path=getattr(args, "json", None),
         loops=LOOPS if getattr(args, "loop", "all") in (None, "all") else (args.loop,),
         long=not getattr(args, "no_long", False) and not quick,
-        cpu_vector_width=int(getattr(args, "cpu_vector_width", 0) or 0),
+        cpu_vector_width=_vector_width_option(getattr(args, "cpu_vector_width", AUTO_WIDTH)),
         numpy_max_batch=numpy_max_batch,
         grad_max_batch=grad_max_batch,
     )
@@ -446,13 +448,34 @@ def _temp_bytes(compiled) -> int | None:
     return None if stats is None else int(stats.temp_size_in_bytes)
 
 
-def compiler_options(cpu_vector_width: int) -> dict | None:
+def _vector_width_option(value) -> int | str:
+    if value in (None, AUTO_WIDTH):
+        return AUTO_WIDTH
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"--cpu-vector-width: {value!r} is not one of {AUTO_WIDTH}, "
+                          f"{', '.join(map(str, CPU_VECTOR_WIDTHS))}") from None
+
+
+def compiler_options(cpu_vector_width: int | str, loop=None) -> dict | None:
     """XLA compile options of the bench's executables: ``xla_cpu_prefer_vector_width`` when ``cpu_vector_width``
-    (bits, one of :data:`CPU_VECTOR_WIDTHS`) is not 0. Set per executable (``compile(compiler_options=...)``), not
-    for the whole process as ``XLA_FLAGS`` would."""
+    (bits, one of :data:`CPU_VECTOR_WIDTHS`) is not 0; :data:`AUTO_WIDTH`: those jaxtrack compiles ``loop`` with
+    (:func:`jaxtrack.engine.compiler_options`), so that the bench times what runs, sweeps and tuning run. Set per
+    executable (``compile(compiler_options=...)``), not for the whole process as ``XLA_FLAGS`` would."""
+    if cpu_vector_width == AUTO_WIDTH:
+        from jaxtrack import engine
+
+        return engine.compiler_options(loop)
     if cpu_vector_width not in CPU_VECTOR_WIDTHS:
-        raise ConfigError(f"--cpu-vector-width: {cpu_vector_width} is not one of {', '.join(map(str, CPU_VECTOR_WIDTHS))}")
+        raise ConfigError(f"--cpu-vector-width: {cpu_vector_width} is not one of {AUTO_WIDTH}, "
+                          f"{', '.join(map(str, CPU_VECTOR_WIDTHS))}")
     return {"xla_cpu_prefer_vector_width": cpu_vector_width} if cpu_vector_width else None
+
+
+def vector_width_of(options: dict | None) -> int:
+    """The width [bits] in ``options`` (0: XLA's default)."""
+    return int((options or {}).get("xla_cpu_prefer_vector_width", 0))
 
 
 def _compiled_row(jitted, args, batch: int, steps: int, devices: int, options: dict | None = None) -> tuple[dict, Any]:
@@ -477,7 +500,7 @@ def _compiled_row(jitted, args, batch: int, steps: int, devices: int, options: d
         "batch": batch, "steps": steps, "devices": devices, "sharded": devices > 1, "seconds": best,
         "seconds_all": times, "cpu_s": timed[times.index(best)][1], "steps_per_s": batch * steps / best,
         "compile_s": compile_s, "first_call_s": first_s, "peak_mem_mb": _memory_mb(compiled, devices),
-        "memory_source": "xla_memory_analysis", "_call": call,
+        "memory_source": "xla_memory_analysis", "cpu_vector_width": vector_width_of(options), "_call": call,
     }
     return row, out
 
@@ -904,8 +927,8 @@ def run_circle(settings: Settings, log=None, progress=None) -> tuple[list[dict],
 
     log = log or _log
     dtype = jnp.dtype(settings.dtype)
-    options = compiler_options(settings.cpu_vector_width)
     built = build_experiment(CIRCLE_CONFIG, settings.dtype)
+    options = compiler_options(settings.cpu_vector_width, built.loop)
     rows: list[dict] = []
     guard = MemoryGuard("circle", rows, log, progress)
     for batch in settings.batches:
@@ -1007,8 +1030,8 @@ def run_rover(settings: Settings, log=None, progress=None) -> list[dict]:
     import jax.numpy as jnp
 
     log = log or _log
-    options = compiler_options(settings.cpu_vector_width)
     built = build_experiment(ROVER_CONFIG, settings.dtype)
+    options = compiler_options(settings.cpu_vector_width, built.loop)
     rows: list[dict] = []
     guard = MemoryGuard("rover", rows, log, progress)
     for batch in settings.batches:
@@ -1112,7 +1135,7 @@ def machine_info() -> dict:
 
 
 def _format_table(rows: list[dict]) -> str:
-    header = ("loop", "impl", "mode", "batch", "steps/s", "compile_s", "peak_MB", "grad/fwd", "x numpy")
+    header = ("loop", "impl", "mode", "simd", "batch", "steps/s", "compile_s", "peak_MB", "grad/fwd", "x numpy")
     lines = []
     for row in rows:
         def fmt(value, spec):
@@ -1123,6 +1146,7 @@ def _format_table(rows: list[dict]) -> str:
                 row.get("loop", "crawler"),
                 row["impl"],
                 row["mode"],
+                _simd_label(row),
                 str(row["batch"]),
                 fmt(row["steps_per_s"], ",.0f"),
                 fmt(row["compile_s"], ".2f"),
@@ -1132,11 +1156,18 @@ def _format_table(rows: list[dict]) -> str:
             )
         )
     widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(header)]
-    out = ["  ".join(h.rjust(w) if i >= 3 else h.ljust(w) for i, (h, w) in enumerate(zip(header, widths)))]
+    out = ["  ".join(h.rjust(w) if i >= 4 else h.ljust(w) for i, (h, w) in enumerate(zip(header, widths)))]
     out.append("  ".join("-" * w for w in widths))
     for line in lines:
-        out.append("  ".join(c.rjust(w) if i >= 3 else c.ljust(w) for i, (c, w) in enumerate(zip(line, widths))))
+        out.append("  ".join(c.rjust(w) if i >= 4 else c.ljust(w) for i, (c, w) in enumerate(zip(line, widths))))
     return "\n".join(out)
+
+
+def _simd_label(row: dict) -> str:
+    """The table's ``simd`` column: the XLA:CPU vector width a JAX row was compiled with (``xla``: XLA's default)."""
+    if row.get("impl") != "jax" or "cpu_vector_width" not in row:
+        return "-"
+    return str(row["cpu_vector_width"]) if row["cpu_vector_width"] else "xla"
 
 
 def cpu_busy_fraction(interval: float = 0.5) -> float | None:
@@ -1200,7 +1231,7 @@ def run_bench(settings: Settings, log=_log, progress=None) -> dict:
 
         dtype = jnp.dtype(settings.dtype)
         loop = build_loop()
-        options = compiler_options(settings.cpu_vector_width)
+        options = compiler_options(settings.cpu_vector_width, loop)
         params = base_params(dtype)
         plant_state = tracked.rest_state(dtype=dtype)
         target = reference_end_point(params.controller, settings.steps)
@@ -1346,7 +1377,8 @@ def run(args: argparse.Namespace) -> int:
         f"{machine['device_count']} {machine['backend']} device(s), jax {machine['jax']}, {settings.dtype}, "
         f"{settings.steps} control steps per rollout (tracked loops: T = {CONTROL_PERIOD * 1e3:g} ms, {SUBSTEPS} "
         "sub-steps; rover: experiments/pdw_task1.toml's period and sub-steps)"
-        + (f"; XLA:CPU vector width {settings.cpu_vector_width} bits" if settings.cpu_vector_width else "")
+        + (f"; XLA:CPU vector width {settings.cpu_vector_width} bits" if settings.cpu_vector_width not in (0, AUTO_WIDTH)
+           else "")
         + (f"; CPU {100 * busy:.0f}% busy before the start" if busy is not None else "")
     )
     print(_format_table(report["results"]))

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 from typing import Any, NamedTuple
 
 import jax
@@ -174,7 +175,91 @@ def rollout(loop: ClosedLoop, params: LoopParams, plant_state, key, num_steps: i
     return jax.lax.scan(body, loop.init(params, plant_state, key), None, length=num_steps)
 
 
-rollout_jit = jax.jit(rollout, static_argnames=("loop", "num_steps", "remat"))
+# --------------------------------------------------------------------------------------------------------------
+# XLA:CPU vector width, per loop
+
+CPU_VECTOR_WIDTHS = (0, 256, 512)
+CPU_VECTOR_WIDTH_ENV = "JAXTRACK_CPU_VECTOR_WIDTH"
+
+
+@functools.cache
+def host_has_avx512() -> bool:
+    """Whether this host's CPU has AVX-512F (Linux ``/proc/cpuinfo``; False where it cannot be read)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as info:
+            return any(line.startswith("flags") and " avx512f" in line for line in info)
+    except OSError:
+        return False
+
+
+def cpu_vector_width(loop) -> int:
+    """The XLA:CPU vector width [bits] the programs of ``loop`` are compiled with; 0 is XLA's default (256 bits
+    on x86).
+
+    ``JAXTRACK_CPU_VECTOR_WIDTH`` (``auto``, the default, or 0, 256, 512) chooses; ``auto`` takes the plant's
+    ``preferred_cpu_vector_width`` on a CPU with AVX-512 and XLA's default elsewhere. Off the CPU backend (GPU) it
+    is always 0. The width is an XLA compile option of each executable (:func:`compiler_options`), not a process
+    flag, so loops of different plants in one process each get their own, and the user's other JAX programs are
+    left alone. Results are deterministic for one width on one machine, but not bitwise the same across widths
+    (the compiler contracts and orders some float operations differently; a float32 loose-sand circle amplifies
+    such ulps, so a sweep's rows move at that level: the plant docstrings give the measured speeds)."""
+    setting = os.environ.get(CPU_VECTOR_WIDTH_ENV, "auto").strip().lower() or "auto"
+    allowed = ("auto",) + tuple(str(w) for w in CPU_VECTOR_WIDTHS)
+    if setting not in allowed:
+        raise ParameterError(f"{CPU_VECTOR_WIDTH_ENV}={setting!r}: allowed values are {', '.join(allowed)}")
+    if jax.default_backend() != "cpu":
+        return 0
+    if setting != "auto":
+        return int(setting)
+    if not host_has_avx512():
+        return 0
+    return int(getattr(loop.plant, "preferred_cpu_vector_width", 0))
+
+
+def compiler_options(loop) -> dict | None:
+    """XLA compile options of the programs of ``loop``: ``xla_cpu_prefer_vector_width`` when
+    :func:`cpu_vector_width` is not 0, else None."""
+    width = cpu_vector_width(loop)
+    return {"xla_cpu_prefer_vector_width": width} if width else None
+
+
+def jit_for_loop(fun, loop, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` with the compile options of ``loop`` (:func:`compiler_options`)."""
+    return jax.jit(fun, compiler_options=compiler_options(loop), **jit_kwargs)
+
+
+class LoopJit:
+    """A jitted function whose compile options follow the closed loop among its arguments (:func:`compiler_options`):
+    one ``jax.jit`` per set of options, chosen at each call by ``loop_of(*args, **kwargs)``. Supports calling,
+    ``lower`` and ``_cache_size`` (the sum over the options seen) like a ``jax.jit`` object."""
+
+    def __init__(self, fun, loop_of, **jit_kwargs):
+        self._fun, self._loop_of, self._jit_kwargs = fun, loop_of, jit_kwargs
+        self._jitted: dict = {}
+        functools.update_wrapper(self, fun)
+
+    def _for(self, args, kwargs):
+        options = compiler_options(self._loop_of(*args, **kwargs))
+        key = tuple(sorted(options.items())) if options else ()
+        if key not in self._jitted:
+            self._jitted[key] = jax.jit(self._fun, compiler_options=options, **self._jit_kwargs)
+        return self._jitted[key]
+
+    def __call__(self, *args, **kwargs):
+        return self._for(args, kwargs)(*args, **kwargs)
+
+    def lower(self, *args, **kwargs):
+        return self._for(args, kwargs).lower(*args, **kwargs)
+
+    def _cache_size(self) -> int:
+        return sum(jitted._cache_size() for jitted in self._jitted.values())
+
+
+def _loop_argument(loop=None, *args, **kwargs):
+    return loop
+
+
+rollout_jit = LoopJit(rollout, _loop_argument, static_argnames=("loop", "num_steps", "remat"))
 
 
 def batch_rollout(
@@ -195,8 +280,8 @@ def batch_rollout(
     return jax.vmap(fn, in_axes=(params_axes, state_axes, 0))(params, plant_state, keys)
 
 
-batch_rollout_jit = jax.jit(
-    batch_rollout, static_argnames=("loop", "num_steps", "params_axes", "state_axes", "remat")
+batch_rollout_jit = LoopJit(
+    batch_rollout, _loop_argument, static_argnames=("loop", "num_steps", "params_axes", "state_axes", "remat")
 )
 
 

@@ -66,7 +66,8 @@ round-robin to the local devices (each device runs its own copy of the executabl
 Chunk size, device count, process count and which process ran which chunk therefore change nothing, bitwise;
 ``replay`` reruns rollout i alone in lane ``i mod batch`` of one block and reproduces its table row exactly;
 ``batch`` itself is part of the sweep's identity (another batch moves results at float32 rounding level).
-Bitwise identity holds within one build (jaxtrack and jax versions, XLA options, CPU): the closed loops amplify
+Bitwise identity holds within one build (jaxtrack and jax versions, XLA options such as the CPU vector width of
+:func:`jaxtrack.engine.cpu_vector_width`, CPU): the closed loops amplify
 rounding, so a change of the compiled arithmetic at rounding level moves some rows by more. Measured on
 ``experiments/sweep_circle.toml`` (10 000 rollouts, 2026-12-18) across the heading filter's rewrite from matrix
 products to entries (float64 states equal to 2e-16): 91 % of the rows bitwise unchanged, 94 rows moved by more than
@@ -154,7 +155,8 @@ SWEEP_DEFAULTS: dict[str, Any] = {
 # is hashed) and whether figures are drawn.
 UNHASHED_KEYS = ("experiment", "figures")
 # Keys sweep.toml holds besides the config (the identity's other parts, :meth:`SweepConfig.identity`).
-STORED_KEYS = ("sha256", "experiment_sha256", "inputs", "jaxtrack_version", "jax_version")
+VERSION_KEYS = ("jaxtrack_version", "jax_version", "cpu_vector_width")
+STORED_KEYS = ("sha256", "experiment_sha256", "inputs", *VERSION_KEYS)
 SAMPLE_STREAM = 2**32 - 1  # fold_in(key(seed), SAMPLE_STREAM) roots the sampled values, apart from rollout keys
 MAX_REDRAWS = 1000
 AFFINE_RTOL = 1e-5
@@ -198,13 +200,17 @@ class SweepConfig:
         return hashlib.sha256(canonical.encode()).hexdigest()
 
 
-def build_versions() -> dict[str, str]:
-    """{"jaxtrack_version", "jax_version"} of this process: part of a sweep's identity."""
+def build_versions(loop=None) -> dict[str, str]:
+    """{"jaxtrack_version", "jax_version", "cpu_vector_width"} of this process (the last: the XLA:CPU vector width
+    ``loop`` is compiled with, :func:`jaxtrack.engine.cpu_vector_width`, 0 for XLA's default): part of a sweep's
+    identity, as each changes the compiled arithmetic at rounding level."""
     import jax
 
     import jaxtrack
+    from jaxtrack import engine
 
-    return {"jaxtrack_version": str(jaxtrack.__version__), "jax_version": str(jax.__version__)}
+    return {"jaxtrack_version": str(jaxtrack.__version__), "jax_version": str(jax.__version__),
+            "cpu_vector_width": str(engine.cpu_vector_width(loop) if loop is not None else 0)}
 
 
 def _directory_sha256(path: Path) -> str:
@@ -788,7 +794,7 @@ class Sweep:
             _resolved_with(self.experiment_source, variant, dict(zip(self.map.choices, combination)))
             .variants[variant], self.config_dir)]
         self.inputs = input_hashes(loaded)
-        self.versions = build_versions()
+        self.versions = build_versions(self.loop)
         self.sha256 = cfg.sha256(self.experiment_sha256, self.inputs, self.versions)
         self.combination = self._combination_index(np.arange(self.rollouts))
         self._types = {path: type(self._resolved_at(path, value)) for path, value in
@@ -888,7 +894,9 @@ class Sweep:
             return engine.batch_rollout(loop, params, initial_state, keys, num_steps, params_axes=axes[0],
                                         state_axes=axes[1], remat=False)[1]
 
-        return jax.jit(block)
+        from jaxtrack import engine
+
+        return engine.jit_for_loop(block, loop)
 
     def _specs(self, device):
         import jax
@@ -1114,7 +1122,7 @@ def read_stored(stored: Path) -> tuple[SweepConfig, str, dict | None, dict]:
     except ConfigError as error:
         raise ConfigError(f"{stored}: {error}") from None
     inputs = data.get("inputs")
-    versions = {key: str(data.get(key, "(not recorded)")) for key in ("jaxtrack_version", "jax_version")}
+    versions = {key: str(data.get(key, "(not recorded)")) for key in VERSION_KEYS}
     return cfg, str(data.get("experiment_sha256", "")), inputs if isinstance(inputs, dict) else None, versions
 
 

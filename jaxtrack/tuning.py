@@ -723,7 +723,10 @@ def keep_finite_update(parameterisation, before, after):
     return raw, opt_state, accepted
 
 
-@functools.partial(jax.jit, static_argnames=("problem", "optimiser"))
+def _problem_loop(problem=None, *args, **kwargs):
+    return problem.loop
+
+
 def train_step(problem: Problem, optimiser: OptimiserSpec, state: TrainState, base_params, initial_state):
     """One optimiser step on a fresh randomised batch. Returns (new state, info of the batch *before* the update:
     loss, grad_norm (before clipping), finite, rejected, mean tracking/effort/velocity terms, worst rollout loss).
@@ -753,8 +756,15 @@ def train_step(problem: Problem, optimiser: OptimiserSpec, state: TrainState, ba
     return TrainState(raw, opt_state, key, state.step + 1), info
 
 
-@functools.partial(jax.jit, static_argnames=("problem",))
+# jitted with the compile options of the problem's loop (jaxtrack.engine.compiler_options)
+train_step = engine.LoopJit(train_step, _problem_loop, static_argnames=("problem", "optimiser"))
+
+
 def objective_value_and_gradient(problem: Problem, raw, base_params, initial_state, key):
     """Jitted (J, dJ/draw) of one batch drawn from ``key`` (for tests and diagnostics)."""
     (value, _), gradient = objective_and_gradient(problem, raw, base_params, initial_state, key)
     return value, gradient
+
+
+objective_value_and_gradient = engine.LoopJit(objective_value_and_gradient, _problem_loop,
+                                              static_argnames=("problem",))

@@ -261,6 +261,17 @@ def test_cpu_vector_width_reaches_the_compiler_and_the_report(tmp_path, capsys, 
     assert bench.compiler_options(512) == {"xla_cpu_prefer_vector_width": 512}
     with pytest.raises(ConfigError, match="--cpu-vector-width: 300"):
         bench.compiler_options(300)
+    # auto (the default): what jaxtrack's runs compile the loop with
+    from jaxtrack import engine
+
+    loop = bench.build_loop()
+    monkeypatch.setattr(engine, "host_has_avx512", lambda: True)
+    monkeypatch.delenv(engine.CPU_VECTOR_WIDTH_ENV, raising=False)
+    assert bench.compiler_options(bench.AUTO_WIDTH, loop) == engine.compiler_options(loop) == {
+        "xla_cpu_prefer_vector_width": 512}
+    monkeypatch.setattr(engine, "host_has_avx512", lambda: False)
+    assert bench.compiler_options(bench.AUTO_WIDTH, loop) is None
+    assert bench.settings_from_args(_args()).cpu_vector_width == bench.AUTO_WIDTH
     from jaxtrack import cli
 
     with pytest.raises(SystemExit) as exited:  # argparse's choice check: exit code 2, one line
@@ -283,7 +294,9 @@ def test_cpu_vector_width_reaches_the_compiler_and_the_report(tmp_path, capsys, 
     assert bench.run(_args(batches="2", steps=2, json=path, loop="crawler", no_numpy=True, no_grad=True,
                            cpu_vector_width=512)) == 0
     assert "XLA:CPU vector width 512 bits" in capsys.readouterr().out
-    assert json.loads(path.read_text())["config"]["cpu_vector_width"] == 512
+    report = json.loads(path.read_text())
+    assert report["config"]["cpu_vector_width"] == 512
+    assert [row["cpu_vector_width"] for row in report["results"] if row["impl"] == "jax"] == [512]
     assert seen and all(options == {"xla_cpu_prefer_vector_width": 512} for options in seen)
 
 

@@ -595,3 +595,51 @@ def test_sharded_batch_rollout_rejects_a_batch_that_does_not_split():
     with pytest.raises(ParameterError, match=f"batch of {count + 1} rollouts cannot be split over {count} devices"):
         engine.sharded_batch_rollout(make_loop(), base, tracked.rest_state(dtype=F64), keys, 2, params_axes=None,
                                      state_axes=None)
+
+
+def test_cpu_vector_width_follows_the_plant_the_host_and_the_environment(monkeypatch):
+    from jaxtrack.plants import rover
+
+    tracked_loop = engine.ClosedLoop(tracked.TrackedVehicle(), None, None, 0.003, 1)
+    rover_loop = engine.ClosedLoop(rover.RoverVehicle(), None, None, 0.01, 1)
+    monkeypatch.delenv(engine.CPU_VECTOR_WIDTH_ENV, raising=False)
+    monkeypatch.setattr(engine, "host_has_avx512", lambda: True)
+    # auto on an AVX-512 CPU: each plant's measured preference (512 for the tracked loops, XLA's default for the rover)
+    assert engine.cpu_vector_width(tracked_loop) == 512 and engine.cpu_vector_width(rover_loop) == 0
+    assert engine.compiler_options(tracked_loop) == {"xla_cpu_prefer_vector_width": 512}
+    assert engine.compiler_options(rover_loop) is None
+    monkeypatch.setattr(engine, "host_has_avx512", lambda: False)
+    assert engine.cpu_vector_width(tracked_loop) == 0
+    monkeypatch.setenv(engine.CPU_VECTOR_WIDTH_ENV, "256")
+    assert engine.cpu_vector_width(tracked_loop) == engine.cpu_vector_width(rover_loop) == 256
+    monkeypatch.setenv(engine.CPU_VECTOR_WIDTH_ENV, "128")
+    with pytest.raises(ParameterError, match=r"JAXTRACK_CPU_VECTOR_WIDTH='128': allowed values are auto, 0, 256, 512"):
+        engine.cpu_vector_width(tracked_loop)
+    # never a CPU option on another backend (XLA:GPU refuses unknown options)
+    monkeypatch.setenv(engine.CPU_VECTOR_WIDTH_ENV, "512")
+    monkeypatch.setattr(engine.jax, "default_backend", lambda: "gpu")
+    assert engine.compiler_options(tracked_loop) is None
+
+
+def test_loop_jit_compiles_with_the_options_of_the_loop_it_is_called_with(monkeypatch):
+    tracked_loop = engine.ClosedLoop(tracked.TrackedVehicle(), None, None, 0.003, 1)
+    seen = []
+    jit = jax.jit
+
+    def spy(fun, **kwargs):
+        seen.append(kwargs.get("compiler_options"))
+        return jit(fun, **kwargs)
+
+    monkeypatch.setattr(engine.jax, "jit", spy)
+    doubled = engine.LoopJit(lambda loop, x: 2 * x, engine._loop_argument, static_argnames=("loop",))
+    monkeypatch.setenv(engine.CPU_VECTOR_WIDTH_ENV, "512")
+    np.testing.assert_array_equal(doubled(tracked_loop, jnp.ones(3)), 2.0)
+    assert seen == [{"xla_cpu_prefer_vector_width": 512}]
+    # the lowering hands them to XLA's compile (jax keeps them on the lowering)
+    lowered = doubled.lower(tracked_loop, jnp.ones(3))
+    assert dict(lowered._lowering._compiler_options_kvs) == {"xla_cpu_prefer_vector_width": 512}
+    monkeypatch.setenv(engine.CPU_VECTOR_WIDTH_ENV, "0")
+    doubled(loop=tracked_loop, x=jnp.ones(3))
+    assert seen == [{"xla_cpu_prefer_vector_width": 512}, None] and doubled._cache_size() == 2
+    doubled(tracked_loop, jnp.ones(3))  # the same options again: the same jitted function, no new one
+    assert len(seen) == 2

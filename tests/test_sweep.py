@@ -458,10 +458,19 @@ def test_resume_refuses_changed_weights_or_versions(tmp_path, capsys, monkeypatc
     stored = sweep_lib.read_stored(out / "sweep.toml")
     assert stored[2] == sw.inputs and stored[3] == sw.versions
     # another jaxtrack version
-    monkeypatch.setattr(sweep_lib, "build_versions", lambda: {**sw.versions, "jaxtrack_version": "0.0.0-other"})
+    monkeypatch.setattr(sweep_lib, "build_versions",
+                        lambda loop=None: {**sw.versions, "jaxtrack_version": "0.0.0-other"})
     newer = sweep_lib.Sweep(cfg, log=lambda *_: None)
     with pytest.raises(sweep_lib.JaxtrackError, match="differs in jaxtrack_version"):
         sweep_lib._prepare_directory(out, cfg, newer, resume=True)
+    monkeypatch.undo()
+    # another XLA:CPU vector width (as on a CPU with or without AVX-512): the compiled arithmetic differs
+    other_width = "256" if sw.versions["cpu_vector_width"] != "256" else "512"
+    monkeypatch.setenv("JAXTRACK_CPU_VECTOR_WIDTH", other_width)
+    wider = sweep_lib.Sweep(cfg, log=lambda *_: None)
+    assert wider.versions["cpu_vector_width"] == other_width
+    with pytest.raises(sweep_lib.JaxtrackError, match="differs in cpu_vector_width"):
+        sweep_lib._prepare_directory(out, cfg, wider, resume=True)
     monkeypatch.undo()
     # the loose-ground network's weights replaced by the concrete one's (as an in-place retraining would)
     shutil.rmtree(experiments / "tvnn_loose_ground" / "network")

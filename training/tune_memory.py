@@ -53,7 +53,7 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from jaxtrack import tuning
+    from jaxtrack import engine, tuning
     from training import tune
 
     cfg = tune.load_config(args.config, [f"optimiser.batch={args.batch}", f"optimiser.horizon={args.horizon}",
@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     report["overrides"] = list(args.set)
     if args.per_rollout:
         start = time.perf_counter()
-        losses, _, rows = jax.jit(tuning.per_rollout_gradients, static_argnums=0)(
+        losses, _, rows = engine.jit_for_loop(tuning.per_rollout_gradients, problem.loop, static_argnums=0)(
             problem, raw, built.params, built.initial_state, key)
         finite = np.isfinite(np.asarray(losses))
         largest = np.zeros(args.batch)

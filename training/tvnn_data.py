@@ -103,7 +103,6 @@ def generate(spec: DataSpec, key):
     keys = jax.random.split(jax.random.fold_in(key, 1), spec.rollouts)
     steps = int(round(spec.duration / spec.control_period))
 
-    @jax.jit
     def run(params, keys):
         _, record = engine.batch_rollout(
             loop, params, tracked.rest_state(), keys, steps, params_axes=axes, state_axes=None, remat=False
@@ -112,5 +111,5 @@ def generate(spec: DataSpec, key):
         skip = int(0.1 / spec.control_period)
         return features[:, skip::spec.stride], record.plant.body_velocity[:, skip::spec.stride, 0]
 
-    features, targets = run(params, keys)
+    features, targets = engine.jit_for_loop(run, loop)(params, keys)
     return features.reshape(-1, features.shape[-1]), targets.reshape(-1)

@@ -173,7 +173,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -1154,7 +1154,15 @@ def zero_output(params: RoverParams, state: RoverState) -> RoverOutput:
 
 @dataclasses.dataclass(frozen=True)
 class RoverVehicle:
-    """The rover plant as an engine component (no numeric state: parameters are passed to each call)."""
+    """The rover plant as an engine component (no numeric state: parameters are passed to each call).
+
+    ``preferred_cpu_vector_width`` (class attribute, bits; :func:`jaxtrack.engine.cpu_vector_width`): 0, XLA's
+    default, on every CPU. With 512-bit vectors the rover loop runs slower: 8,611 against 12,235 control steps/s
+    (batch 4096, 10 steps, two host devices, 2026-12-24, the project's Zen 5 VM), as it did on the Intel Xeon VM
+    (2026-12-18, README).
+    """
+
+    preferred_cpu_vector_width: ClassVar[int] = 0
 
     def step(self, params: RoverParams, state: RoverState, control: RoverControl, dt):
         """:func:`step`; ``control`` is a :class:`RoverControl`."""

@@ -91,7 +91,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -754,9 +754,16 @@ class TrackedVehicle:
 
     Attributes (static): lateral_quadrature_nodes: Gauss–Legendre nodes of the skid resistance (module docstring:
     8 are accurate to 0.25 % at 0.3 rad/s turns, 32 to 1e-4 at 1 rad/s; config ``vehicle.lateral_quadrature_nodes``).
+
+    ``preferred_cpu_vector_width`` (class attribute, bits): what :func:`jaxtrack.engine.cpu_vector_width` compiles
+    loops of this plant with on CPUs with AVX-512. Measured 2026-12-24 on the project's 2-core AMD EPYC VM (Zen 5,
+    AVX-512), float32, batch 4096, two host devices, 100 control steps, ``jaxtrack bench --batches 4096 --no-long
+    --no-grad --cpu-vector-width 512|0``: the circle loop 3.17–3.27 M against 2.16–2.21 M control steps/s, the
+    crawler loop 4.82 M against 3.01 M; the circle's gradient 356k against 331k steps/s.
     """
 
     lateral_quadrature_nodes: int = LATERAL_QUADRATURE_NODES
+    preferred_cpu_vector_width: ClassVar[int] = 512
 
     def step(self, params: TrackedParams, state: TrackedState, control, dt):
         """:func:`step`; ``control`` is (2,) [N m] sprocket torques."""
