@@ -17,8 +17,11 @@ Accuracy (``tests/test_fastmath.py``, against NumPy in float64 and float32):
   2 ulps of the correctly rounded value for |x| ≤ :data:`SINCOS_DOMAIN` (asserted; in float64 within 1e-30
   absolute at the zeros kπ/2, where the three-part π/2 bounds it), which holds every angle of a wheel's contact
   patch (|θ| ≤ π/2 and half-differences of such angles) with a wide margin; out to |x| = 1000 the float32 error
-  stays below 1e-7 absolute. Not meant for unbounded angles such as a vehicle's heading: those keep
-  ``jnp.sin``/``jnp.cos``.
+  stays below 1e-7 absolute, and out to |x| = 1e4 rad (1,600 turns of a vehicle's unwrapped heading) it is
+  9.1e-8 absolute in float32 (jnp.sin: 3.2e-8; the spacing of float32 values near 1 is 6e-8) and 2.2e-16 in
+  float64 (tested). The tracked plant's heading, the position controller's heading and the trajectories' phase
+  ω t use it since 2026-12-24: XLA:CPU called libm's ``sincosf`` for them one element at a time, 2.9 % of the
+  circle loop's samples on the project's Zen 5 VM (``perf``, batch 4096), and the loop ran 5 % faster without.
 - :func:`positive_power` is exp(y log x): its relative error is about (1 + |y log x|) ulps (a few ulps for the
   normal stress (cos(θ₁ − δ) − cos θ₁)^n with n ≈ 1 and a gap above 1e-4).
 

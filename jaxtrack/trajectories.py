@@ -21,6 +21,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxtrack import fastmath
+
 
 class TrajectoryParams(NamedTuple):
     """Coefficients of the family above [m, m/s, m/s², rad/s, rad, rad/s]; ``heading_from_path`` 1.0 makes
@@ -59,7 +61,7 @@ def preset(name: str, dtype=jnp.float32, **overrides) -> TrajectoryParams:
 def command(params: TrajectoryParams, time):
     """(position (3,), velocity (3,), acceleration (3,)) of x^cmd at ``time`` [s], world frame."""
     p = params
-    s, c = jnp.sin(p.omega * time), jnp.cos(p.omega * time)
+    s, c = fastmath.sincos(p.omega * time)
     x = p.c0 + p.c1 * time + p.c2 * time**2 + p.a * s
     y = p.d0 + p.d1 * time + p.d2 * time**2 - p.b * c
     dx = p.c1 + 2 * p.c2 * time + p.a * p.omega * c

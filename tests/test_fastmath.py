@@ -40,6 +40,18 @@ def test_sincos_float32_absolute_error_far_outside_the_domain():
     assert np.abs(np.asarray(cos_x, np.float64) - np.cos(wide)).max() < 1e-7
 
 
+def test_sincos_of_a_heading_after_many_turns():
+    # The vehicles' headings and the trajectory's phase ω t use it unwrapped: to |x| = 1e4 rad (1,600 turns) the
+    # float32 result stays within 1e-7 absolutely (measured 9.1e-8, jnp.sin 3.2e-8: both below the ~6e-8 spacing
+    # of float32 values near 1), float64 within 4.5e-16 (measured 2.2e-16).
+    for dtype, bound in ((np.float32, 1e-7), (np.float64, 4.5e-16)):
+        x = np.random.default_rng(0).uniform(-1e4, 1e4, 400_000).astype(dtype)
+        sin_x, cos_x = jax.jit(fastmath.sincos)(jnp.asarray(x))
+        wide = x.astype(np.float64)
+        assert np.abs(np.asarray(sin_x, np.float64) - np.sin(wide)).max() < bound, dtype
+        assert np.abs(np.asarray(cos_x, np.float64) - np.cos(wide)).max() < bound, dtype
+
+
 def test_sincos_float64_within_two_ulps_of_numpy():
     x = _angles(fastmath.SINCOS_DOMAIN, 400_001, np.float64)
     sin_x, cos_x = jax.jit(fastmath.sincos)(jnp.asarray(x))

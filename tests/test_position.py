@@ -180,3 +180,20 @@ def test_a_controller_blow_up_with_finite_plant_states_is_flagged_diverged():
     variant = {"controller": {"kind": "position"}}
     assert experiment.diverged(plant).tolist() == [False, False]
     assert experiment.records_diverged(records, [variant, variant]).tolist() == [False, True]
+
+
+def test_heading_wrap_is_the_arctan2_form_without_transcendentals():
+    # _wrap(a) = a − 2π round(a / 2π) against arctan2(sin a, cos a) (the form used until 2026-12-24), float64, away
+    # from the jump at ±π where the two may pick different ends; derivative exactly 1.
+    import jax
+    import jax.numpy as jnp
+
+    from jaxtrack.controllers import position
+
+    angles = np.linspace(-60.0, 60.0, 200_001)
+    angles = angles[np.abs(np.abs(np.mod(angles + np.pi, 2 * np.pi) - np.pi) - np.pi) > 1e-9]
+    wrapped = np.asarray(position._wrap(jnp.asarray(angles)))
+    np.testing.assert_allclose(wrapped, np.arctan2(np.sin(angles), np.cos(angles)), rtol=0, atol=1e-13)
+    assert np.all(np.abs(wrapped) <= np.pi)
+    assert np.all(np.asarray(jax.vmap(jax.grad(position._wrap))(jnp.asarray(angles[:1000]))) == 1.0)
+    assert float(position._wrap(jnp.asarray(0.3))) == 0.3  # inside (−π, π]: unchanged, bitwise

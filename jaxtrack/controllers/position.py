@@ -72,11 +72,13 @@ rest; ``training/tune.py`` lists them all.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from jaxtrack import fastmath
 from jaxtrack.controllers import distribution
 from jaxtrack.errors import ParameterError
 from jaxtrack.observers import first_order, heading, tvnn
@@ -221,7 +223,10 @@ def virtual_turning_rate(lateral_disturbance, forward_speed, gain, limit, speed_
 
 
 def _wrap(angle):
-    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+    """angle [rad] wrapped to [−π, π] as angle − 2π round(angle / 2π): exact for |angle| ≤ π, derivative 1, and no
+    transcendental call (XLA:CPU calls libm's atan2, sin and cos one element at a time; arctan2(sin, cos), the form
+    used until 2026-12-24, gave the same values to rounding)."""
+    return angle - (2.0 * math.pi) * jnp.round(angle / (2.0 * math.pi))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -290,7 +295,7 @@ class PositionController:
         # 4. heading
         heading_state = heading.step(p.heading, state.heading, measurement.gyro, measurement.accel[1], velocity_estimate)
         phi, yaw_rate = heading_state.heading, heading_state.yaw_rate
-        cos_phi, sin_phi = jnp.cos(phi), jnp.sin(phi)
+        sin_phi, cos_phi = fastmath.sincos(phi)
         # 5. crawler velocities (eq. 10) and DFOB (eq. 11)
         half_tread = 0.5 * p.tread
         crawler_velocity = jnp.stack([velocity_estimate + half_tread * yaw_rate, velocity_estimate - half_tread * yaw_rate])

@@ -98,7 +98,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.ad_checkpoint import checkpoint_name
 
-from jaxtrack import small_linalg
+from jaxtrack import fastmath, small_linalg
 from jaxtrack.engine_names import IMPLICIT_ROOT
 from jaxtrack.errors import ParameterError, check_ranges, fill_defaults
 from jaxtrack.terrain import shear_fraction_and_slope_positive, track_traction
@@ -374,7 +374,8 @@ def state_derivative(params: TrackedParams, state: TrackedState, torque,
     """
     phi = state.pose[2]
     v_x, v_y, yaw_rate = state.body_velocity[0], state.body_velocity[1], state.body_velocity[2]
-    pose_rate = jnp.stack([v_x * jnp.cos(phi) - v_y * jnp.sin(phi), v_x * jnp.sin(phi) + v_y * jnp.cos(phi), yaw_rate])
+    sin_phi, cos_phi = fastmath.sincos(phi)
+    pose_rate = jnp.stack([v_x * cos_phi - v_y * sin_phi, v_x * sin_phi + v_y * cos_phi, yaw_rate])
     ground_speed = crawler_ground_speed(params, state.body_velocity)
     force, _ = driving_forces(params, state.crawler_speed, ground_speed)
     crawler_acceleration = (motor_force(params, torque, state.crawler_speed) - force) / crawler_mass(params)
@@ -723,7 +724,7 @@ def step(params: TrackedParams, state: TrackedState, torque, dt,
     new_velocity = jnp.stack([v_x, v_y, yaw_rate])
 
     mid_heading = state.pose[2] + 0.5 * dt * yaw_rate
-    cos_h, sin_h = jnp.cos(mid_heading), jnp.sin(mid_heading)
+    sin_h, cos_h = fastmath.sincos(mid_heading)
     pose = jnp.stack(
         [
             state.pose[0] + dt * (v_x * cos_h - v_y * sin_h),
