@@ -30,6 +30,11 @@ of its sub-steps' implicit solves, a few numbers per sub-step whose recomputatio
 backward pass differentiates the residual at the root, ``custom_root``, and needs the root only). Measured
 2026-12-24 on the 2-core AMD EPYC VM, float32: the circle's 20 s gradient at batch 64 took 3.2–3.6 s against
 4.1–4.5 s recomputing everything; the rover loop's gradient at batch 1024 over 10 control steps 3.1 s against 4.6 s.
+
+Compilation: :data:`rollout_jit`, :data:`batch_rollout_jit` (:class:`LoopJit`) and :func:`jit_for_loop` compile
+with the XLA options of the loop they run (:func:`compiler_options`): on a CPU with AVX-512 the plant's preferred
+vector width (512 bits for the tracked vehicle, XLA's default for the rover: :func:`cpu_vector_width`), overridable
+with ``JAXTRACK_CPU_VECTOR_WIDTH``. Every jaxtrack entry point that runs a loop compiles through them.
 """
 
 from __future__ import annotations

@@ -193,6 +193,28 @@ def tvnn_ground_note(resolved: dict, config_dir: Path) -> str | None:
             "extrapolated there (README, 'three behaviours a sweep will show')")
 
 
+def tvnn_symmetry_note(resolved: dict, config_dir: Path) -> str | None:
+    """One line where a variant evaluates its TVNN otherwise than it was fitted (the checkpoint's ``tvnn.json``
+    report ``symmetry``, ``jaxtrack train-tvnn``'s ``fit.symmetry``: "none" where it records none) and the
+    network was fitted as its symmetric projection: its raw outputs were never fitted then. None otherwise (a raw
+    fit evaluated through the projection is the default, and the projection of a fit is never worse on symmetric
+    data: :func:`jaxtrack.observers.tvnn.apply_symmetric`)."""
+    box = tvnn_training_box(resolved, config_dir)
+    if box is None:
+        return None
+    checkpoint = tvnn_checkpoint_path(resolved["controller"]["tvnn_checkpoint"], resolved["terrain"]["surface"],
+                                      config_dir)
+    try:
+        fitted = json.loads((checkpoint / "tvnn.json").read_text())["report"].get("symmetry", "none")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    evaluated = resolved["controller"].get("tvnn_symmetry", "mirror_odd")
+    if fitted == "mirror_odd" and evaluated != "mirror_odd":
+        return (f"the TVNN {checkpoint.name!r} was fitted as its symmetric projection (fit.symmetry = 'mirror_odd') "
+                f"but controller.tvnn_symmetry = {evaluated!r} evaluates the raw network, which was never fitted")
+    return None
+
+
 def _build_position(resolved: dict, config_dir: Path) -> Built:
     """The position-control system of paper 1 (:mod:`jaxtrack.controllers.position`) on the tracked vehicle."""
     from jaxtrack.controllers import position
@@ -468,9 +490,9 @@ def run(cfg: config_lib.Config, out_dir: str | Path, *, figures: bool | None = N
     log(f"jaxtrack run: {exp['name']} — {len(cfg.variants)} variant(s) × {exp['duration']:g} s at "
         f"{exp['control_period'] * 1e3:g} ms ({exp['dtype']}), compiling and running ...")
     for name, resolved in cfg.variants.items():
-        note = tvnn_ground_note(resolved, config_directory(cfg))
-        if note:
-            log(f"  note: variant {name!r}: {note}")
+        for note in (tvnn_ground_note(resolved, config_directory(cfg)), tvnn_symmetry_note(resolved, config_directory(cfg))):
+            if note:
+                log(f"  note: variant {name!r}: {note}")
     start = time.perf_counter()
     names, first, records = run_variants(cfg)
     wall = time.perf_counter() - start

@@ -513,6 +513,8 @@ def test_end_to_end_fine_tuning_descends_and_the_after_metrics_use_the_written_n
     for key in ("tvnn_velocity_rmse", "velocity_estimate_rmse"):
         assert metrics[key] == document["after"][key], key
     assert metrics["positioning_error"] == document["after"]["positioning_error"]
+    # the checkpoint records which function was fitted: the loop's (the default symmetric projection)
+    assert json.loads((output / "tvnn.json").read_text())["report"]["symmetry"] == "mirror_odd"
 
 
 def test_end_to_end_held_out_seed_must_differ_from_the_training_seed(tmp_path, capsys):

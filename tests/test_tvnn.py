@@ -86,11 +86,12 @@ def test_with_the_symmetric_tvnn_the_mirrored_circle_is_the_mirror_image():
     np.testing.assert_allclose(poses("mirror_odd", True), counter * np.asarray([1.0, -1.0, -1.0]), rtol=0, atol=1e-9)
 
 
-def test_training_round_trip_and_beats_a_constant(tmp_path):
+@pytest.mark.parametrize("symmetry", ["none", "mirror_odd"])
+def test_training_round_trip_and_beats_a_constant(tmp_path, symmetry):
     config = tmp_path / "train.toml"
     config.write_text(
         "[data]\nrollouts = 12\nduration = 2.0\nstride = 8\n[fit]\nsteps = 300\nbatch_size = 512\n"
-        "validation_fraction = 0.25\n[output]\ncheckpoint = \"net\"\n"
+        f"validation_fraction = 0.25\nsymmetry = \"{symmetry}\"\n[output]\ncheckpoint = \"net\"\n"
     )
     report = train_tvnn.run(str(config), log=lambda *_: None)
     # Better than the best constant (RMSE = std of the target) on held-out rollouts. (Not better than the encoder
@@ -100,7 +101,9 @@ def test_training_round_trip_and_beats_a_constant(tmp_path):
     # The checkpoint holds the fitted network: its outputs on the report's probe inputs, bitwise.
     loaded = tvnn.load(tmp_path / "net", dtype=jnp.float32)
     assert (tmp_path / "net" / "tvnn.json").exists()
-    outputs = tvnn.apply(loaded, jnp.asarray(report["probe_features"], jnp.float32))
+    assert report["symmetry"] == symmetry
+    evaluate = tvnn.apply_symmetric if symmetry == "mirror_odd" else tvnn.apply
+    outputs = evaluate(loaded, jnp.asarray(report["probe_features"], jnp.float32))
     assert [float(v) for v in np.asarray(outputs)] == report["probe_outputs"]
 
 
@@ -137,6 +140,30 @@ def test_auto_networks_hold_their_presets_and_an_override_off_the_training_groun
     assert experiment.tvnn_training_ground(circle.parent / "no_such_network") == {}
 
 
+def test_a_network_fitted_symmetric_and_evaluated_raw_is_noted(tmp_path):
+    import json
+    import shutil
+
+    from jaxtrack import config as config_lib
+    from jaxtrack import experiment
+
+    circle = experiment.SHIPPED_EXPERIMENTS / "circle.toml"
+    shipped = config_lib.load(circle, ["controller.tvnn_symmetry=none"]).variants["proposed"]
+    assert experiment.tvnn_symmetry_note(shipped, circle.parent) is None  # fitted raw: no note either way
+    fitted = tmp_path / "symmetric_net"
+    shutil.copytree(circle.parent / "tvnn_loose_ground", fitted)
+    document = json.loads((fitted / "tvnn.json").read_text())
+    document["report"]["symmetry"] = "mirror_odd"
+    (fitted / "tvnn.json").write_text(json.dumps(document))
+    for symmetry, noted in (("none", True), ("mirror_odd", False)):
+        resolved = config_lib.load(circle, [f"controller.tvnn_checkpoint={fitted}",
+                                            f"controller.tvnn_symmetry={symmetry}"]).variants["proposed"]
+        note = experiment.tvnn_symmetry_note(resolved, circle.parent)
+        assert (note is not None) == noted, symmetry
+        if noted:
+            assert "'symmetric_net'" in note and "controller.tvnn_symmetry = 'none'" in note and "\n" not in note
+
+
 @pytest.mark.parametrize(
     "text, named",
     [
@@ -144,6 +171,7 @@ def test_auto_networks_hold_their_presets_and_an_override_off_the_training_groun
         ("[data]\nfriction = [0.9, 0.3]\n", "data.friction"),
         ("[fit]\nlearning_rate = -1.0\n", "fit.learning_rate"),
         ("[fit]\nbogus = 1\n", "fit.bogus"),
+        ("[fit]\nsymmetry = \"odd\"\n", "fit.symmetry"),
     ],
 )
 def test_bad_training_config(tmp_path, text, named):

@@ -5,6 +5,15 @@ evidence-tuned weight penalty). The honest substitute here is **L2-regularised l
 (optax), the penalty weight ``fit.l2`` fixed in the config, with a held-out validation split reported; no evidence
 re-estimation is done.
 
+``fit.symmetry = "mirror_odd"`` fits the network's projection onto the plant's mirror and reversal symmetries
+(:func:`jaxtrack.observers.tvnn.apply_symmetric`), the function the position controller evaluates by default,
+instead of the raw network (``"none"``, the default, which is how the shipped checkpoints were fitted: re-running
+their configs reproduces them). The report's RMSEs are those of the fitted function. Measured on
+``experiments/tvnn_loose_ground.toml``'s data (2026-12-24, float32, 337,408 samples): validation RMSE 4.084 mm/s
+fitted symmetric against 4.086 mm/s for the raw fit's projection (4.595 mm/s evaluated raw): on data this
+symmetric, projecting after the fit loses nothing. A symmetric fit evaluated raw reads 50.8 mm/s (its raw outputs
+are never fitted); ``jaxtrack run`` notes that combination (:func:`jaxtrack.experiment.tvnn_symmetry_note`).
+
 The checkpoint directory holds the orbax ``network`` item (weights and standardisation) and ``tvnn.json`` with the
 feature order, the training config, its sha256, and the train/validation RMSE.
 """
@@ -51,6 +60,11 @@ SCHEMA = {
         "batch_size": config_lib.Field("int", 4096, "", 1, 10**7, None, "minibatch size"),
         "validation_fraction": _f(0.2, "", 0.0, 0.9, "share of rollouts held out"),
         "seed": config_lib.Field("int", 0, "", 0, 2**31 - 1, None, "seed of the initialisation and batches"),
+        "symmetry": config_lib.Field(
+            "str", "none", choices=tvnn.SYMMETRIES,
+            help="the network the loss is taken on: none (the raw network; the shipped checkpoints were fitted so) or "
+                 "mirror_odd (its projection onto the plant's symmetries, tvnn.apply_symmetric, which the position "
+                 "controller evaluates by default: controller.tvnn_symmetry)"),
     },
     "output": {
         "checkpoint": config_lib.Field("str", "tvnn", help="checkpoint directory, relative to the config file"),
@@ -95,8 +109,11 @@ def fit(features, targets, fit_config: dict, rollouts: int, log=print):
     opt_state = optimiser.init(params.network)
     l2 = fit_config["l2"]
 
+    # the network the controller will evaluate (tvnn.SYMMETRIES; controller.tvnn_symmetry)
+    predict = tvnn.apply_symmetric if fit_config.get("symmetry", "none") == "mirror_odd" else tvnn.apply
+
     def loss_fn(network, x, y):
-        prediction = tvnn.apply(params._replace(network=network), x)
+        prediction = predict(params._replace(network=network), x)
         weights = sum(jnp.sum(w**2) for path, w in jax.tree_util.tree_leaves_with_path(network) if "kernel" in str(path))
         return jnp.mean(((prediction - y) / params.output_scale) ** 2) + l2 * weights
 
@@ -118,7 +135,7 @@ def fit(features, targets, fit_config: dict, rollouts: int, log=print):
     params = params._replace(network=network)
 
     def rmse(x, y):
-        return float(np.sqrt(np.mean((np.asarray(tvnn.apply(params, x)) - y) ** 2))) if len(y) else float("nan")
+        return float(np.sqrt(np.mean((np.asarray(predict(params, x)) - y) ** 2))) if len(y) else float("nan")
 
     naive = lambda x: 0.5 * 0.05 * (x[:, 0] + x[:, 1])  # noqa: E731  (R (θ̇_r + θ̇_l)/2, the slip-blind estimate)
     report = {
@@ -130,7 +147,9 @@ def fit(features, targets, fit_config: dict, rollouts: int, log=print):
         "validation_constant_rmse": float(np.std(valid_y)) if len(valid_y) else None,
         # a few training inputs and the fitted network's outputs, so that a loaded checkpoint can be checked
         "probe_features": np.asarray(train_x[:4], np.float64).tolist(),
-        "probe_outputs": [float(v) for v in np.asarray(tvnn.apply(params, train_x[:4]))],
+        "probe_outputs": [float(v) for v in np.asarray(predict(params, train_x[:4]))],
+        # the network the RMSEs and probe outputs are of (fit.symmetry)
+        "symmetry": fit_config.get("symmetry", "none"),
         "samples": int(features.shape[0]),
         "fit_seconds": time.perf_counter() - start,
     }

@@ -96,7 +96,10 @@ def run(config_path: str, out: str | None = None, overrides=(), resume: bool = F
         "config": cfg,
         "config_sha256": hashlib.sha256(canonical.encode()).hexdigest(),
         "fitting": f"end-to-end fine-tuning through the closed loop from {start.name} (training/tvnn_end_to_end.py)",
-        "report": {"before": document["before"], "after": document["after"], "steps": document["steps"]},
+        # symmetry: the function the loop evaluated and so fitted (controller.tvnn_symmetry; jaxtrack.experiment's
+        # tvnn_symmetry_note names a later raw evaluation of a symmetric fit)
+        "report": {"before": document["before"], "after": document["after"], "steps": document["steps"],
+                   "symmetry": setup.resolved["controller"].get("tvnn_symmetry", "none")},
     }
     train_tvnn.save(params, output, metadata)
     _check_written(output, params)
