@@ -4,7 +4,13 @@ Every random draw comes from the key the engine passes to :func:`init` (per roll
 step, derived as ``fold_in(rollout_key, step_index)``), so a rollout is reproducible from its key alone.
 
 * Encoders: sprocket angle quantised to ``counts_per_rev`` counts per revolution (Table 2: 3072 PPR; the pulses are
-  taken as counts per sprocket revolution, no ×4 quadrature decoding assumed), floor quantisation.
+  taken as counts per sprocket revolution, no ×4 quadrature decoding assumed), floor quantisation. Table 2 calls it
+  the *motor* encoder; we count it per sprocket revolution because the paper's model has no gear between them
+  (eq. 13 maps the motor rates straight to v = R θ̇, and J_m is given "motor-shaft converted"). The plant's
+  torque–speed line does assume a ~1:30 gear (:mod:`jaxtrack.plants.tracked`); were the 3072 PPR on the motor side
+  of such a gear, the sprocket would see 92,160 counts per revolution (4× that with quadrature decoding):
+  ``sensors.counts_per_rev`` sets it. The coarser reading is the conservative one (30× the quantisation noise in
+  the encoder speed that feeds the TVNN and the DFOBs).
 * IMU: gyro ω_m = φ̇ + b_g + n_g and accelerometer a_m = (a_x, a_y) + b_a + n_a in the vehicle frame. Biases are
   constant per rollout, drawn at :func:`init` from N(0, bias_std²); noises are white, N(0, noise_std²) per sample.
   Before a run the vehicle stands still while the gyro is averaged over ``gyro_calibration_samples`` samples (the
