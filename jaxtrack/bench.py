@@ -143,7 +143,7 @@ DEFAULT_STEPS = 100
 QUICK_STEPS = 20
 MAX_BATCH = 1 << 20
 MAX_STEPS = 100_000
-CPU_VECTOR_WIDTHS = (0, 256, 512)  # --cpu-vector-width: XLA:CPU preferred SIMD widths in bits (0: XLA default)
+CPU_VECTOR_WIDTHS = (0, 256, 512)  # --cpu-vector-width: XLA:CPU preferred SIMD widths in bits (engine's; 0: XLA default)
 AUTO_WIDTH = "auto"  # --cpu-vector-width auto: each loop's width as jaxtrack compiles it (engine.cpu_vector_width)
 CONTROL_PERIOD = 0.003
 SUBSTEPS = 6
@@ -463,14 +463,14 @@ def compiler_options(cpu_vector_width: int | str, loop=None) -> dict | None:
     (bits, one of :data:`CPU_VECTOR_WIDTHS`) is not 0; :data:`AUTO_WIDTH`: those jaxtrack compiles ``loop`` with
     (:func:`jaxtrack.engine.compiler_options`), so that the bench times what runs, sweeps and tuning run. Set per
     executable (``compile(compiler_options=...)``), not for the whole process as ``XLA_FLAGS`` would."""
-    if cpu_vector_width == AUTO_WIDTH:
-        from jaxtrack import engine
+    from jaxtrack import engine
 
+    if cpu_vector_width == AUTO_WIDTH:
         return engine.compiler_options(loop)
     if cpu_vector_width not in CPU_VECTOR_WIDTHS:
         raise ConfigError(f"--cpu-vector-width: {cpu_vector_width} is not one of {AUTO_WIDTH}, "
                           f"{', '.join(map(str, CPU_VECTOR_WIDTHS))}")
-    return {"xla_cpu_prefer_vector_width": cpu_vector_width} if cpu_vector_width else None
+    return engine.width_options(cpu_vector_width)
 
 
 def vector_width_of(options: dict | None) -> int:

@@ -221,11 +221,15 @@ def cpu_vector_width(loop) -> int:
     return int(getattr(loop.plant, "preferred_cpu_vector_width", 0))
 
 
+def width_options(width: int) -> dict | None:
+    """XLA compile options for an XLA:CPU vector width [bits]: ``xla_cpu_prefer_vector_width``, or None for 0
+    (XLA's default)."""
+    return {"xla_cpu_prefer_vector_width": int(width)} if width else None
+
+
 def compiler_options(loop) -> dict | None:
-    """XLA compile options of the programs of ``loop``: ``xla_cpu_prefer_vector_width`` when
-    :func:`cpu_vector_width` is not 0, else None."""
-    width = cpu_vector_width(loop)
-    return {"xla_cpu_prefer_vector_width": width} if width else None
+    """XLA compile options of the programs of ``loop``: :func:`width_options` of :func:`cpu_vector_width`."""
+    return width_options(cpu_vector_width(loop))
 
 
 def jit_for_loop(fun, loop, **jit_kwargs):

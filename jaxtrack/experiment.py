@@ -489,8 +489,9 @@ def run(cfg: config_lib.Config, out_dir: str | Path, *, figures: bool | None = N
     exp = cfg.experiment
     log(f"jaxtrack run: {exp['name']} — {len(cfg.variants)} variant(s) × {exp['duration']:g} s at "
         f"{exp['control_period'] * 1e3:g} ms ({exp['dtype']}), compiling and running ...")
+    config_dir = config_directory(cfg)
     for name, resolved in cfg.variants.items():
-        for note in (tvnn_ground_note(resolved, config_directory(cfg)), tvnn_symmetry_note(resolved, config_directory(cfg))):
+        for note in (tvnn_ground_note(resolved, config_dir), tvnn_symmetry_note(resolved, config_dir)):
             if note:
                 log(f"  note: variant {name!r}: {note}")
     start = time.perf_counter()

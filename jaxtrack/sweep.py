@@ -200,7 +200,7 @@ class SweepConfig:
         return hashlib.sha256(canonical.encode()).hexdigest()
 
 
-def build_versions(loop=None) -> dict[str, str]:
+def build_versions(loop) -> dict[str, str]:
     """{"jaxtrack_version", "jax_version", "cpu_vector_width"} of this process (the last: the XLA:CPU vector width
     ``loop`` is compiled with, :func:`jaxtrack.engine.cpu_vector_width`, 0 for XLA's default): part of a sweep's
     identity, as each changes the compiled arithmetic at rounding level."""
@@ -210,7 +210,7 @@ def build_versions(loop=None) -> dict[str, str]:
     from jaxtrack import engine
 
     return {"jaxtrack_version": str(jaxtrack.__version__), "jax_version": str(jax.__version__),
-            "cpu_vector_width": str(engine.cpu_vector_width(loop) if loop is not None else 0)}
+            "cpu_vector_width": str(engine.cpu_vector_width(loop))}
 
 
 def _directory_sha256(path: Path) -> str:

@@ -110,7 +110,8 @@ def fit(features, targets, fit_config: dict, rollouts: int, log=print):
     l2 = fit_config["l2"]
 
     # the network the controller will evaluate (tvnn.SYMMETRIES; controller.tvnn_symmetry)
-    predict = tvnn.apply_symmetric if fit_config.get("symmetry", "none") == "mirror_odd" else tvnn.apply
+    symmetry = fit_config.get("symmetry", "none")
+    predict = tvnn.apply_symmetric if symmetry == "mirror_odd" else tvnn.apply
 
     def loss_fn(network, x, y):
         prediction = predict(params._replace(network=network), x)
@@ -149,7 +150,7 @@ def fit(features, targets, fit_config: dict, rollouts: int, log=print):
         "probe_features": np.asarray(train_x[:4], np.float64).tolist(),
         "probe_outputs": [float(v) for v in np.asarray(predict(params, train_x[:4]))],
         # the network the RMSEs and probe outputs are of (fit.symmetry)
-        "symmetry": fit_config.get("symmetry", "none"),
+        "symmetry": symmetry,
         "samples": int(features.shape[0]),
         "fit_seconds": time.perf_counter() - start,
     }
