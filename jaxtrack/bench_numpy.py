@@ -236,7 +236,8 @@ def motor_force(c: PlantConstants, torque, speed, derivative: bool = False):
 def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, torque, dt):
     """Backward-Euler crawler speeds (B, 2): the bracketed, safeguarded Newton iteration of
     ``jaxtrack.plants.tracked._solve_crawler_speed``: the same bracket, narrowed by the residual's sign at the same
-    kinks, the same start on the side of monotone convergence, the same iteration limit, early exit and bisection rule."""
+    kinks, the same start (the previous speed, else the end of monotone convergence), the same iteration limit, early
+    exit and bisection rule."""
     mass = c.crawler_mass_2
 
     def residual(speed, derivative=False):
@@ -248,16 +249,8 @@ def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, torque, dt):
     force_bound = c.torque_limit_2 / c.sprocket_radius_2
     reach_of_forces = dt * (force_bound + c.bound_2) / mass
     low, high = crawler_speed - reach_of_forces, crawler_speed + reach_of_forces
-    effective = np.clip(torque, -c.torque_limit_2, c.torque_limit_2)
-    beyond = c.no_load_speed_2 * (1.0 + c.torque_limit_2 / c.stall_torque_2)
-    motor_kinks = (
-        c.no_load_speed_2 * (1.0 - effective / c.stall_torque_2),
-        -c.no_load_speed_2 * (1.0 + effective / c.stall_torque_2),
-        beyond,
-        -beyond,
-    )
     reach = np.maximum(np.abs(ground), c.floor_2)
-    for kink in (*motor_kinks, -reach, reach, ground - reach, ground + reach):
+    for kink in (-reach, reach, ground - reach, ground + reach):
         value, _ = residual(kink)
         low = np.where((value <= 0) & (kink > low), kink, low)
         high = np.where((value >= 0) & (kink < high), kink, high)
@@ -265,7 +258,9 @@ def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, torque, dt):
     value = mass * (ground - crawler_speed) / dt - motor_force(c, torque, ground)[0]
     low = np.where((value <= 0) & (ground > low), ground, low)
     high = np.where((value >= 0) & (ground < high), ground, high)
-    speed = np.where(value <= 0, low, high)  # value = r(v_g): the root is on the concave side when <= 0
+    # The previous speed where the bracket holds it, else the end of monotone convergence (value = r(v_g): the
+    # root is on the concave side when <= 0).
+    speed = np.where((crawler_speed > low) & (crawler_speed < high), crawler_speed, np.where(value <= 0, low, high))
     band = 2.0 * (np.abs(crawler_speed) + reach_of_forces)  # M h / J_c (tracked._crawler_problem)
     tolerance_factor = NEWTON_TOLERANCE_ULPS * np.finfo(speed.dtype).eps
     resolution = NEWTON_BAND_ULPS * np.finfo(speed.dtype).eps * band
@@ -282,7 +277,9 @@ def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, torque, dt):
         inside = (candidate >= new_low) & (candidate <= new_high) & (np.abs(step) < new_high - new_low)
         new_speed = np.where(inside, candidate, 0.5 * (new_low + new_high))
         tolerance = tolerance_factor * np.maximum(np.abs(new_speed), c.floor_2)
-        converged = (inside & (np.abs(step) <= tolerance)) | (new_high - new_low <= np.maximum(tolerance, resolution))
+        width = new_high - new_low
+        # tracked.newton_iteration: the band test stops a Newton point only
+        converged = (inside & ((np.abs(step) <= tolerance) | (width <= resolution))) | (width <= tolerance)
         # An element that has stopped keeps its speed (tracked._newton's per-element freeze; its bracket is not read
         # again for its result).
         speed = np.where(done, speed, new_speed)

@@ -300,7 +300,7 @@ def test_brackets_known_reciprocals_give_the_generic_bracket_bitwise(dtype):
     """The bracket (``_crawler_problem(...).bracket``) evaluates the residual at the slip kinks ±m and v_g ± m with
     the reciprocals 1/max(|v⁺|, m) known in advance (m = max(|v_g|, ε): 1/m, or 1/(|v_g| + m) at the kink farther
     from 0) and at v_g without the traction (zero slip). Against the bracket from the generic residual at the same
-    kinks: bitwise the same start, ends and band, in float32 and float64, over random states, ground speeds of
+    kinks: bitwise the same start (the previous speed where the bracket holds it), ends and band, in float32 and float64, over random states, ground speeds of
     both signs, exactly 0, at ±ε and just inside and outside it."""
     params = tracked.default_params("loose_sand", dtype)
     rng = np.random.default_rng(11)
@@ -315,22 +315,20 @@ def test_brackets_known_reciprocals_give_the_generic_bracket_bitwise(dtype):
 
     def both(speed, ground_speed, torque):
         problem = tracked._crawler_problem(params, speed, ground_speed, torque, dt)
-        low, high = problem.bracket()[1:3]
-        # the generic bracket: the residual at the motor kinks' ends (the same code) and then at all five slip
-        # kinks through value_and_slope, as before the reciprocals were shared
+        # the generic bracket: the residual at all five slip kinks through value_and_slope, as before the
+        # reciprocals were shared
         reach_of_forces = dt * (params.torque_limit / params.sprocket_radius + tracked.crawler_normal_force(params)
                                 * params.friction) / tracked.crawler_mass(params)
         lo, hi = speed - reach_of_forces, speed + reach_of_forces
-        effective = jnp.clip(torque, -params.torque_limit, params.torque_limit)
-        beyond = params.no_load_speed * (1.0 + params.torque_limit / params.stall_torque)
         reach = jnp.maximum(jnp.abs(ground_speed), params.slip_velocity_floor)
-        for kink in (params.no_load_speed * (1.0 - effective / params.stall_torque),
-                     -params.no_load_speed * (1.0 + effective / params.stall_torque), beyond, -beyond,
-                     -reach, reach, ground_speed - reach, ground_speed + reach, ground_speed):
+        for kink in (-reach, reach, ground_speed - reach, ground_speed + reach, ground_speed):
             value = problem.value_and_slope(kink)[0]
             lo = jnp.where((value <= 0) & (kink > lo), kink, lo)
             hi = jnp.where((value >= 0) & (kink < hi), kink, hi)
-        return problem.bracket()[:3], (jnp.where(value <= 0, lo, hi), lo, hi)
+        # the start: the previous speed where the bracket holds it, else the end of monotone convergence
+        monotone_end = jnp.where(value <= 0, lo, hi)
+        start = jnp.where((speed > lo) & (speed < hi), speed, monotone_end)
+        return problem.bracket()[:3], (start, lo, hi)
 
     shared, generic = jax.jit(jax.vmap(jax.vmap(both)))(crawler_speed, ground, torques)
     for got, expected, name in zip(shared, generic, ("start", "low", "high")):

@@ -93,6 +93,19 @@ def test_gradient_matches_central_finite_differences_and_saturations_are_inactiv
     raw = problem.parameterisation.initial_raw(built.params, jnp.float64)
     _, gradient = tuning.objective_value_and_gradient(problem, raw, built.params, built.initial_state, key)
     step = 1e-8
+    # A central difference carries the objective's rounding noise σ over step (its own error ~0.7 σ/step). σ is
+    # measured here, as the scatter of J about a line through five points 1e-9 apart along the first gain (measured
+    # 2026-12-24: 4e-17, ~20 ulps of J = 0.0096): 4 σ/step is then 1.6e-8, negligible against 1e-4 |dJ/dz| for all
+    # but the smallest component (dJ/dz = -5.5e-6 for K_pp's y-x entry: 5.5e-10), which passed or failed with the
+    # rounding of the crawler solve's stopping points. A larger step is no way out: at 1e-6 the loop's quantised
+    # encoders already switch (a central difference of the opposite sign for K_pp's x-x entry).
+    first = next(iter(raw))
+    offsets = np.arange(-2, 3) * 1e-9
+    along = [float(tuning.objective_value_and_gradient(
+        problem, {**raw, first: raw[first] + jnp.zeros_like(raw[first]).at[(0,) * np.ndim(raw[first])].set(o)},
+        built.params, built.initial_state, key)[0]) for o in offsets]
+    noise = float(np.std(np.asarray(along) - np.polyval(np.polyfit(offsets, along, 1), offsets), ddof=2))
+    assert noise < 1e-14 * abs(along[2])  # rounding, not a kink
     for name, value in raw.items():
         for index in np.ndindex(np.shape(value)):
             shift = jnp.zeros_like(value).at[index].set(step)
@@ -102,7 +115,7 @@ def test_gradient_matches_central_finite_differences_and_saturations_are_inactiv
                                                            built.initial_state, key)
             central = float((plus - minus) / (2 * step))
             exact = float(np.asarray(gradient[name])[index])
-            assert abs(exact - central) <= 1e-4 * abs(exact), (name, index, exact, central)
+            assert abs(exact - central) <= 1e-4 * abs(exact) + 4 * noise / step, (name, index, exact, central, noise)
             assert abs(exact) > 1e-6
 
     # the setting is smooth: no saturation or clipping acts on any rollout of the batch over the horizon

@@ -105,7 +105,7 @@ from jaxtrack.terrain import shear_fraction_and_slope_positive, track_traction
 
 LATERAL_QUADRATURE_NODES = 8
 CRAWLER_SOLVER_ITERATIONS = 16
-NEWTON_UNROLL = 2  # Newton iterations per loop trip (fewer loop-carried copies; the early exit is tested per trip)
+NEWTON_UNROLL = 1  # Newton iterations per loop trip (fewer loop-carried copies; the early exit is tested per trip)
 NEWTON_TOLERANCE_ULPS = 4  # an element stops after a Newton step of at most this many ulps of max(|v⁺|, ε)
 NEWTON_BAND_ULPS = 1  # ... or once its bracket is within this many ulps of the residual's rounding band (see _newton)
 
@@ -504,38 +504,36 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         return value, mass_rate + d_force + jnp.where(on_line, line_slope, 0.0)
 
     def bracket():
-        """(guess, low, high, band): the bracket narrowed at the kinks, the monotone Newton start, and the
-        residual's rounding scale as a speed, band = M h/J_c [m/s]: M = 2 (J_c |v|/h + τ_max/R + N μ) bounds the sum
-        of the residual's terms' magnitudes |J_c v⁺/h| + |J_c v/h| + |F_mt| + |F_dr| for any v⁺ in the initial
-        bracket (so ulps of M bound its rounding error), and J_c/h is its smallest slope (:func:`_newton`)."""
+        """(guess, low, high, band): the Newton start, the bracket narrowed at the slip kinks and at v_g, and the
+        residual's rounding scale as a speed, band = M h/J_c [m/s].
+
+        M = 2 (J_c |v|/h + τ_max/R + N μ) bounds the sum of the residual's terms' magnitudes
+        |J_c v⁺/h| + |J_c v/h| + |F_mt| + |F_dr| for any v⁺ in the initial bracket (so ulps of M bound its rounding
+        error), and J_c/h is its smallest slope (:func:`_newton`)."""
         reach_of_forces = dt * (force_bound + traction_bound) / mass  # |v⁺ − v| ≤ h (τ_max/R + N μ)/J_c
         low, high = crawler_speed - reach_of_forces, crawler_speed + reach_of_forces
-        # The motor lines' kinks (where the back-EMF line meets the commanded or the current-limited torque) bend
-        # the residual convex; the bracket is narrowed at them first, so that Newton starts in a kink-free piece.
+
         def narrowed(kink, value, low, high):
             # the residual is increasing: r(kink) <= 0 puts the root above the kink, r(kink) >= 0 below it
             return jnp.where((value <= 0) & (kink > low), kink, low), jnp.where((value >= 0) & (kink < high), kink, high)
 
-        effective = jnp.clip(torque, -params.torque_limit, params.torque_limit)
-        beyond = params.no_load_speed * (1.0 + params.torque_limit / params.stall_torque)
-        for kink in (
-            params.no_load_speed * (1.0 - effective / params.stall_torque),
-            -params.no_load_speed * (1.0 + effective / params.stall_torque),
-            beyond,
-            -beyond,
-        ):
-            low, high = narrowed(kink, value_and_slope(kink)[0], low, high)
-        # Start Newton on the side from which it converges monotonically. λ(v⁺) is non-decreasing, concave for
-        # v⁺ ≥ v_g and convex for v⁺ ≤ v_g (its kinks, |v⁺| = m and the clip at v⁺ = v_g ± m with
-        # m = max(|v_g|, ε), all bend that way), and f is concave for λ ≥ 0 and odd, so the residual is concave
-        # above v_g and convex below. Newton from a point with r ≤ 0 on the concave side (r ≥ 0 on the convex side)
-        # never overshoots the root. Started on the other side, it jumps across the steep traction sigmoid from one
-        # flat end to the other and can cycle. The residual is increasing, so its sign at v_g and at the kinks
-        # tells on which side of each the root lies and narrows the bracket (fewer iterations).
+        # λ(v⁺) is non-decreasing, concave for v⁺ ≥ v_g and convex for v⁺ ≤ v_g (its kinks, |v⁺| = m and the clip
+        # at v⁺ = v_g ± m with m = max(|v_g|, ε), all bend that way), and f is concave for λ ≥ 0 and odd, so the
+        # traction part of the residual is concave above v_g and convex below; the motor's torque–speed lines add
+        # convex kinks (where a back-EMF line meets the commanded or the current-limited torque). Newton from a
+        # point with r ≤ 0 on the concave side (r ≥ 0 on the convex side) does not overshoot the root within a
+        # kink-free piece; started on the other side, it can jump across the steep traction sigmoid from one flat
+        # end to the other (the bracket and :func:`_newton`'s bisection catch that). The residual is increasing, so
+        # its sign at v_g and at the slip kinks tells on which side of each the root lies and narrows the bracket.
         #
         # The denominators max(|v⁺|, m) at these kinks are known: m at ±m, m at the kink of g ± m nearer to 0 and
         # |v_g| + m at the farther one (|g ± m| = |g| + m there, in floating point too), so two reciprocals serve
         # the four; at v_g the slip and hence the traction are zero.
+        #
+        # The motor kinks are not evaluated (they were, until 2026-12-24): once Newton starts from the previous
+        # speed (below), narrowing there changed the iteration counts of the circle loop and of the test suite's
+        # random and spinning-up problem sets by under 0.1 on average, and their four residual evaluations were
+        # 10-15 % of the circle loop's time.
         reach = ground_floor
         inverse_reach = 1.0 / reach
         inverse_far = 1.0 / (jnp.abs(ground_speed) + reach)
@@ -550,8 +548,12 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         value_at_ground = value_without_traction(ground_speed)
         low, high = narrowed(ground_speed, value_at_ground, low, high)
         band = 2.0 * (jnp.abs(crawler_speed) + reach_of_forces)
-        # The root lies on the concave side (above v_g) when r(v_g) <= 0.
-        return jnp.where(value_at_ground <= 0, low, high), low, high, band
+        # Warm start: the previous speed v (the previous sub-step's root, which moves by h times the crawler's
+        # acceleration) is usually far nearer the root than either end; where the bracket excludes it, the end from
+        # which Newton converges monotonically (the root lies on the concave side, above v_g, when r(v_g) <= 0).
+        monotone_end = jnp.where(value_at_ground <= 0, low, high)
+        guess = jnp.where((crawler_speed > low) & (crawler_speed < high), crawler_speed, monotone_end)
+        return guess, low, high, band
 
     return _CrawlerProblem(residual, value_and_slope, bracket)
 
@@ -591,6 +593,32 @@ def _crawler_newton_batched(axis_size, in_batched, params, crawler_speed, ground
         params, pair(crawler_speed, speed_batched), pair(ground_speed, ground_batched), pair(torque, torque_batched), dt
     )
     return jnp.transpose(jnp.broadcast_to(speeds, (2, axis_size))), True
+
+
+def newton_iteration(value_and_slope, resolution, tolerance_factor, scale, carry):
+    """One safeguarded Newton iteration of :func:`_newton` on ``carry`` = (speed, low, high, done), elementwise;
+    returns the next carry (a stopped element keeps its speed).
+
+    ``value_and_slope(v)`` gives the residual and its slope, ``resolution`` the bracket width below which a Newton
+    step stops (ulps of the residual's band), ``tolerance_factor`` the step tolerance in ulps of
+    max(|v⁺|, ``scale``)."""
+    speed, low, high, done = carry
+    value, slope = value_and_slope(speed)
+    step = value / slope
+    new_low = jnp.where(step <= 0, speed, low)
+    new_high = jnp.where(step >= 0, speed, high)
+    candidate = speed - step
+    width = new_high - new_low
+    # A step spanning the whole bracket lands on the other end, already evaluated: a 2-cycle; bisect.
+    inside = (candidate >= new_low) & (candidate <= new_high) & (jnp.abs(step) < width)
+    new_speed = jnp.where(inside, candidate, 0.5 * (new_low + new_high))
+    tolerance = tolerance_factor * jnp.maximum(jnp.abs(new_speed), scale)
+    # The band test stops a Newton point only: the bisection or end it replaces may lie anywhere in the band.
+    converged = (inside & ((jnp.abs(step) <= tolerance) | (width <= resolution))) | (width <= tolerance)
+    # Only the speed is frozen: a stopped element's bracket is not read again for its result (``done`` stays set),
+    # and without its selects XLA:CPU no longer re-derives the frozen brackets in every later iteration's fusions
+    # (measured: crawler loop +13-24 % at batch 2048 on one device).
+    return jnp.where(done, speed, new_speed), new_low, new_high, done | converged
 
 
 def _newton(problems, starts, scale):
@@ -643,26 +671,12 @@ def _newton(problems, starts, scale):
     tolerance_factor = NEWTON_TOLERANCE_ULPS * jnp.finfo(dtype).eps
     band_factor = NEWTON_BAND_ULPS * jnp.finfo(dtype).eps
 
-    def newton(problem, resolution, carry):
-        speed, low, high, done = carry
-        value, slope = problem.value_and_slope(speed)
-        step = value / slope
-        new_low = jnp.where(step <= 0, speed, low)
-        new_high = jnp.where(step >= 0, speed, high)
-        candidate = speed - step
-        # A step spanning the whole bracket lands on the other end, already evaluated: a 2-cycle; bisect.
-        inside = (candidate >= new_low) & (candidate <= new_high) & (jnp.abs(step) < new_high - new_low)
-        new_speed = jnp.where(inside, candidate, 0.5 * (new_low + new_high))
-        tolerance = tolerance_factor * jnp.maximum(jnp.abs(new_speed), scale)
-        converged = (inside & (jnp.abs(step) <= tolerance)) | (new_high - new_low <= jnp.maximum(tolerance, resolution))
-        # Only the speed is frozen: a stopped element's bracket is not read again for its result (``done`` stays set),
-        # and without its selects XLA:CPU no longer re-derives the frozen brackets in every later iteration's fusions
-        # (measured: crawler loop +13-24 % at batch 2048 on one device).
-        return jnp.where(done, speed, new_speed), new_low, new_high, done | converged
-
     def block(carries):
         for _ in range(NEWTON_UNROLL):
-            carries = tuple(newton(*args) for args in zip(problems, resolutions, carries))
+            carries = tuple(
+                newton_iteration(problem.value_and_slope, resolution, tolerance_factor, scale, carry)
+                for problem, resolution, carry in zip(problems, resolutions, carries)
+            )
         return carries
 
     def cond(state):
