@@ -65,8 +65,9 @@ One step of length h is
 
 1. crawler speeds, backward Euler with the ground speeds frozen at the start of the step:
    J_c (v⁺ − v)/h = τ/R − F(v⁺, v_g). The residual is strictly increasing in v⁺ and |F| ≤ N μ, so its unique
-   root lies in v + h(τ/R ∓ N μ)/J_c; it is found by a bracketed, safeguarded Newton iteration started on the
-   side of the root from which it converges monotonically (the residual is concave above v_g, convex below), and
+   root lies in v + h(τ/R ∓ N μ)/J_c; it is found by a bracketed, safeguarded Newton iteration started from the
+   previous speed v (else on the side of the root from which it converges monotonically: the residual's traction
+   part is concave above v_g, convex below), and
    differentiated by the implicit-function theorem (``jax.lax.custom_root``), not through the iterations;
 2. body velocities (v_x, v_y, φ̇), linearly implicit (Rosenbrock–)Euler under the driving forces F(v⁺, v_g) of
    step 1, so that the body receives exactly the reaction the crawler solve balanced:
@@ -530,10 +531,13 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         # |v_g| + m at the farther one (|g ± m| = |g| + m there, in floating point too), so two reciprocals serve
         # the four; at v_g the slip and hence the traction are zero.
         #
-        # The motor kinks are not evaluated (they were, until 2026-12-24): once Newton starts from the previous
-        # speed (below), narrowing there changed the iteration counts of the circle loop and of the test suite's
-        # random and spinning-up problem sets by under 0.1 on average, and their four residual evaluations were
-        # 10-15 % of the circle loop's time.
+        # The motor kinks are not evaluated (they were, until 2026-12-24). With Newton started from the previous
+        # speed (below), narrowing there left the circle loop's iteration counts as they were (batch 1024, 100
+        # control steps: 3.03 iterations per solve, the batch's worst 4.89 per sub-step, with or without), and their
+        # four residual evaluations per crawler and sub-step were 10-15 % of the loop's time (4.23-4.45 M against
+        # 3.81-3.86 M control steps/s at batch 4096). Where the previous speed is no guide, as in the test suite's
+        # random problems (float32, 3 ms steps on loose sand), solves take more iterations without them: 5.6
+        # against 4.0 on average, the same 99th percentile (9 against 8) and no more reaching the limit.
         reach = ground_floor
         inverse_reach = 1.0 / reach
         inverse_far = 1.0 / (jnp.abs(ground_speed) + reach)
@@ -625,10 +629,20 @@ def _newton(problems, starts, scale):
     """Safeguarded Newton iterations on each problem from its (guess, low, high, band), elementwise; returns the
     speeds.
 
-    One iteration: r, r' = the residual and its slope (``value_and_slope``, :func:`_crawler_problem`); step = r/r';
-    the bracket end on the side of r's sign moves to the iterate (r' ≥ J_c/h > 0, so sign(step) = sign(r), and the
-    step's sign is tested); the Newton point is taken when it lies inside the bracket and the step is shorter than
-    the bracket, else the bracket's midpoint.
+    One iteration (:func:`newton_iteration`): r, r' = the residual and its slope (``value_and_slope``,
+    :func:`_crawler_problem`); step = r/r'; the bracket end on the side of r's sign moves to the iterate
+    (r' ≥ J_c/h > 0, so sign(step) = sign(r), and the step's sign is tested); the Newton point is taken when it lies
+    inside the bracket and the step is shorter than the bracket, else the bracket's midpoint.
+
+    The start is the previous speed v, the root of the previous sub-step's residual (:func:`_crawler_problem`),
+    where the bracket holds it. Measured on the circle loop (float32, batch 1024, 100 control steps, 2026-12-24):
+    3.0 iterations per solve against 4.9 from the monotone bracket end, the batch's worst per sub-step 4.9 against
+    7.7; the slowest solves follow the control period's torque steps (the first of its six sub-steps). Over the
+    bundled sweep's ground range (below) 2.8 against 4.7 per solve. The start does not change where an element
+    stops beyond the float32 rounding band (the stop-accuracy tests). Measured and not kept with it: an iterate
+    thrown beyond the bracket on the side of monotone convergence moved to that side's end instead of the midpoint
+    (the motor kinks, no longer evaluated, bend the residual convex there: bisection-like 40-iteration cycles on
+    the test suite's random problems).
 
     Each element stops on its own (it is frozen: later iterations leave its speed unchanged) after the first
     iteration whose Newton step was taken and no longer than :data:`NEWTON_TOLERANCE_ULPS` units in the last place
@@ -645,8 +659,10 @@ def _newton(problems, starts, scale):
     closing on them. Measured at batch 4096 on the circle loop: the NumPy twin had some element run all 16
     iterations in 331 of 600 sub-steps (none with the band test, 52 sub-steps needing a 9th iteration); the JAX
     loop ran 2.56 trips of 4 iterations per sub-step on average, 2.17 with the band test (2026-12-16, slopes by
-    jvp; 4.06 trips of 2 since 2026-12-24). Monotone Newton steps approach the root from one side and leave the
-    bracket wide, so the band test does not cut them short (the float64-root tests
+    jvp; 4.06 trips of 2 since 2026-12-24, 5.4 trips of 1 since the warm start below). Monotone Newton steps
+    approach the root from one side and leave the bracket wide, so the band test does not cut them short; it
+    stops Newton points only, not the midpoints of bisections (which may lie anywhere in the band: with the warm
+    start one stood 1e-5 m/s off a root the iteration reaches to 5e-10; the float64-root tests
     in ``tests/test_tracked_plant.py``). What it does not catch: an iterate that creeps towards the root by steps
     inside the band without crossing it (8 of the 65,536 spinning-up problems of the test, in JAX's rounding); it
     stops at the iteration limit, within the band. Measured over the bundled circle sweep's ground range (an 8 × 8
@@ -654,7 +670,9 @@ def _newton(problems, starts, scale):
     crawler solves reached the limit, all at μ = 0.386 on the crawler running backwards (roots −0.06 to −0.01 m/s,
     negative torque) while the other one alternately grips and spins (the circle asks for more force than that
     ground gives), every one within 2.7e-7 m/s of the float64 root of its float32 inputs (Newton in float64 from
-    the returned speed). That is why this solve reports no ``unconverged`` flag like the rover's
+    the returned speed). The same grid with the warm start (2026-12-24, before the band stop was restricted to
+    Newton points): 2.84 iterations per solve against 4.73, 11 solves of 5.1 M at the limit against 9 (not re-checked
+    against float64). That is why this solve reports no ``unconverged`` flag like the rover's
     (:func:`jaxtrack.plants.rover._newton`): it would flag rounding. Tests that catch creep were measured and not
     kept: |r| ≤ ulps·M per iteration, or the step tolerance raised to ulps·M/r' (2.0 trips on the circle loop), make
     XLA:CPU re-evaluate the residual in the fusions that carry the stop flag (the crawler loop 13–24 % slower); a
