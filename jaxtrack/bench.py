@@ -39,7 +39,8 @@ there were five such loops per control step (tick key, sensor split, three noise
 copy thunks. Registering JAX's unrolled lowering for CPU gave the same bits and +1-6 % (three pairs), not worth
 overriding a private JAX lowering; since 2026-12-17 the sensors draw their five samples in one call (two loops per
 step: the tick key and that draw; circle +3-5 %). Tried and dropped: Newton trips of 2 iterations (finer exit, slower: more
-loop overhead); carrying (speed, low, high, done) stacked in one array (3-4x slower: XLA then recomputes the residual
+loop overhead; on 2026-12-24, once the Newton started from the previous speed and needed fewer iterations, trips
+of 1 became the faster choice, ``tracked.NEWTON_UNROLL``); carrying (speed, low, high, done) stacked in one array (3-4x slower: XLA then recomputes the residual
 for every stacked output); fast-math divides (``--xla_cpu_fast_math_honor_division=false``), within the VM's noise.
 
 Arithmetic (:func:`circle_work`, :mod:`jaxtrack.bench_work`; printed after the table): one circle control step of
