@@ -661,6 +661,28 @@ def test_crawler_newton_stop_is_as_accurate_as_iterating_to_the_limit(surface, d
     assert np.median(stop_error) <= 1.5 * np.median(full_error) + 1e-12
 
 
+def test_crawler_newton_from_a_steady_state_needs_two_iterations(monkeypatch):
+    # The solve starts from the previous speed (tracked._crawler_problem's warm start). At a steady state (the motor
+    # force balances the traction at v, so v is also the root of the next step's residual) Newton from there stops
+    # at once: two iterations give the speeds that sixteen give. From the bracket's monotone end, as before the warm
+    # start, two were not enough for 1815 of these 2036 steady vehicles (measured with that code, 2026-12-24).
+    # Float64, ground speeds and torques held fixed while 200 solves (0.1 s at 0.5 ms) settle each crawler.
+    params = tracked.default_params("loose_sand", F64)
+    states, torques, _ = random_crawler_states(np.random.default_rng(5), 2048)
+    dt = 5e-4
+    solve = _batched_crawler_newton()
+    for _ in range(200):
+        states = states._replace(crawler_speed=solve(params, states, torques, dt))
+    settled = np.asarray(states.crawler_speed)
+    full = np.asarray(solve(params, states, torques, dt))
+    steady = np.all(np.abs(full - settled) <= 1e-12, axis=1)  # both crawlers of a vehicle (they share the loop)
+    assert steady.sum() > 1500  # 2036 of 2048 settle within 0.1 s; the others are still spinning up or down
+    monkeypatch.setattr(tracked, "NEWTON_UNROLL", 1)
+    monkeypatch.setattr(tracked, "CRAWLER_SOLVER_ITERATIONS", 2)
+    two = np.asarray(_batched_crawler_newton()(params, states, torques, dt))
+    np.testing.assert_allclose(two[steady], full[steady], rtol=0, atol=1e-12)
+
+
 def _spinning_problems(count: int):
     """Float32 crawler problems on the traction law's sliding plateau (spinning up from rest or from a slipping
     speed, μ 0.3–0.9, τ 0.2–1 N m), where the residual is flat (slope ≈ J_c/h) and its rounding dithers Newton."""
