@@ -617,7 +617,7 @@ def newton_iteration(value_and_slope, resolution, tolerance_factor, scale, carry
     inside = (candidate >= new_low) & (candidate <= new_high) & (jnp.abs(step) < width)
     new_speed = jnp.where(inside, candidate, 0.5 * (new_low + new_high))
     tolerance = tolerance_factor * jnp.maximum(jnp.abs(new_speed), scale)
-    # The band test stops a Newton point only: the bisection or end it replaces may lie anywhere in the band.
+    # The band test stops a Newton point only: a bisection midpoint may lie anywhere in the band.
     converged = (inside & ((jnp.abs(step) <= tolerance) | (width <= resolution))) | (width <= tolerance)
     # Only the speed is frozen: a stopped element's bracket is not read again for its result (``done`` stays set),
     # and without its selects XLA:CPU no longer re-derives the frozen brackets in every later iteration's fusions
