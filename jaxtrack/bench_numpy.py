@@ -250,7 +250,7 @@ def solve_crawler_speed(c: PlantConstants, crawler_speed, ground, torque, dt):
     reach_of_forces = dt * (force_bound + c.bound_2) / mass
     low, high = crawler_speed - reach_of_forces, crawler_speed + reach_of_forces
     reach = np.maximum(np.abs(ground), c.floor_2)
-    for kink in (-reach, reach, ground - reach, ground + reach):
+    for kink in (ground - reach, ground + reach):
         value, _ = residual(kink)
         low = np.where((value <= 0) & (kink > low), kink, low)
         high = np.where((value >= 0) & (kink < high), kink, high)

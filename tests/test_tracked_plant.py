@@ -297,11 +297,11 @@ def test_newtons_written_out_slope_is_the_residuals_derivative(surface):
 
 @pytest.mark.parametrize("dtype", [jnp.float32, F64])
 def test_brackets_known_reciprocals_give_the_generic_bracket_bitwise(dtype):
-    """The bracket (``_crawler_problem(...).bracket``) evaluates the residual at the slip kinks ±m and v_g ± m with
+    """The bracket (``_crawler_problem(...).bracket``) evaluates the residual at the slip clip's kinks v_g ± m with
     the reciprocals 1/max(|v⁺|, m) known in advance (m = max(|v_g|, ε): 1/m, or 1/(|v_g| + m) at the kink farther
     from 0) and at v_g without the traction (zero slip). Against the bracket from the generic residual at the same
-    kinks: bitwise the same start (the previous speed where the bracket holds it), ends and band, in float32 and float64, over random states, ground speeds of
-    both signs, exactly 0, at ±ε and just inside and outside it."""
+    kinks: bitwise the same start (the previous speed where the bracket holds it), ends and band, in float32 and
+    float64, over random states, ground speeds of both signs, exactly 0, at ±ε and just inside and outside it."""
     params = tracked.default_params("loose_sand", dtype)
     rng = np.random.default_rng(11)
     states, torques, ground = random_crawler_states(rng, 20000)
@@ -315,13 +315,13 @@ def test_brackets_known_reciprocals_give_the_generic_bracket_bitwise(dtype):
 
     def both(speed, ground_speed, torque):
         problem = tracked._crawler_problem(params, speed, ground_speed, torque, dt)
-        # the generic bracket: the residual at all five slip kinks through value_and_slope, as before the
-        # reciprocals were shared
+        # the generic bracket: the residual at the slip clip's kinks and at v_g through value_and_slope, as before
+        # the reciprocals were shared
         reach_of_forces = dt * (params.torque_limit / params.sprocket_radius + tracked.crawler_normal_force(params)
                                 * params.friction) / tracked.crawler_mass(params)
         lo, hi = speed - reach_of_forces, speed + reach_of_forces
         reach = jnp.maximum(jnp.abs(ground_speed), params.slip_velocity_floor)
-        for kink in (-reach, reach, ground_speed - reach, ground_speed + reach, ground_speed):
+        for kink in (ground_speed - reach, ground_speed + reach, ground_speed):
             value = problem.value_and_slope(kink)[0]
             lo = jnp.where((value <= 0) & (kink > lo), kink, lo)
             hi = jnp.where((value >= 0) & (kink < hi), kink, hi)
@@ -336,7 +336,7 @@ def test_brackets_known_reciprocals_give_the_generic_bracket_bitwise(dtype):
     # the draw reaches every slip kink as a bracket end, where a wrong reciprocal would show
     g, reach = np.asarray(ground), np.maximum(np.abs(np.asarray(ground)), floor)
     ends = np.concatenate([np.asarray(generic[1]), np.asarray(generic[2])])
-    for kink in (g, -reach, reach, g - reach, g + reach):
+    for kink in (g, g - reach, g + reach):
         assert np.sum(ends == np.concatenate([kink, kink])) > 100
 
 

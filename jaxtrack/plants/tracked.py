@@ -505,7 +505,7 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         return value, mass_rate + d_force + jnp.where(on_line, line_slope, 0.0)
 
     def bracket():
-        """(guess, low, high, band): the Newton start, the bracket narrowed at the slip kinks and at v_g, and the
+        """(guess, low, high, band): the Newton start, the bracket narrowed at v_g ± m and at v_g, and the
         residual's rounding scale as a speed, band = M h/J_c [m/s].
 
         M = 2 (J_c |v|/h + τ_max/R + N μ) bounds the sum of the residual's terms' magnitudes
@@ -525,11 +525,16 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         # point with r ≤ 0 on the concave side (r ≥ 0 on the convex side) does not overshoot the root within a
         # kink-free piece; started on the other side, it can jump across the steep traction sigmoid from one flat
         # end to the other (the bracket and :func:`_newton`'s bisection catch that). The residual is increasing, so
-        # its sign at v_g and at the slip kinks tells on which side of each the root lies and narrows the bracket.
+        # its sign at v_g and at the slip clip's kinks v_g ± m tells on which side of each the root lies and narrows
+        # the bracket.
         #
-        # The denominators max(|v⁺|, m) at these kinks are known: m at ±m, m at the kink of g ± m nearer to 0 and
-        # |v_g| + m at the farther one (|g ± m| = |g| + m there, in floating point too), so two reciprocals serve
-        # the four; at v_g the slip and hence the traction are zero.
+        # The denominators max(|v⁺|, m) at these kinks are known: m at the kink of g ± m nearer to 0 and |v_g| + m
+        # at the farther one (|g ± m| = |g| + m there, in floating point too); at v_g the slip and hence the
+        # traction are zero. The kinks at |v⁺| = m (where the denominator leaves the floor) are not evaluated
+        # (they were, until 2026-12-24): with the warm start, the circle loop ran 7 % faster without them (nine
+        # in-process alternating rounds at batch 4096, every one faster), and the test suite's random problems took
+        # as many iterations (float32, 0.5 ms steps on concrete: 5.98 against 5.95 on average, as many reaching the
+        # limit).
         #
         # The motor kinks are not evaluated (they were, until 2026-12-24). With Newton started from the previous
         # speed (below), narrowing there left the circle loop's iteration counts as they were (batch 1024, 100
@@ -543,8 +548,6 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         inverse_far = 1.0 / (jnp.abs(ground_speed) + reach)
         ahead = ground_speed >= 0
         for kink, inverse in (
-            (-reach, inverse_reach),
-            (reach, inverse_reach),
             (ground_speed - reach, jnp.where(ahead, inverse_reach, inverse_far)),
             (ground_speed + reach, jnp.where(ahead, inverse_far, inverse_reach)),
         ):
