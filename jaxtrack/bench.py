@@ -124,6 +124,7 @@ import time
 import tracemalloc
 from typing import Any
 
+from jaxtrack.engine_names import CPU_VECTOR_WIDTHS  # --cpu-vector-width's explicit choices
 from jaxtrack.errors import ConfigError
 
 DEFAULT_BATCHES = (1, 1024, 4096, 16384)
@@ -144,7 +145,6 @@ DEFAULT_STEPS = 100
 QUICK_STEPS = 20
 MAX_BATCH = 1 << 20
 MAX_STEPS = 100_000
-CPU_VECTOR_WIDTHS = (0, 256, 512)  # --cpu-vector-width: XLA:CPU preferred SIMD widths in bits (engine's; 0: XLA default)
 AUTO_WIDTH = "auto"  # --cpu-vector-width auto: each loop's width as jaxtrack compiles it (engine.cpu_vector_width)
 CONTROL_PERIOD = 0.003
 SUBSTEPS = 6

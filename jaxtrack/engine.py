@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxtrack.engine_names import IMPLICIT_ROOT
+from jaxtrack.engine_names import CPU_VECTOR_WIDTHS, IMPLICIT_ROOT
 from jaxtrack.errors import ParameterError
 
 # What reverse mode keeps of a checkpointed control step: the sub-steps' implicit roots (module docstring).
@@ -183,7 +183,6 @@ def rollout(loop: ClosedLoop, params: LoopParams, plant_state, key, num_steps: i
 # --------------------------------------------------------------------------------------------------------------
 # XLA:CPU vector width, per loop
 
-CPU_VECTOR_WIDTHS = (0, 256, 512)
 CPU_VECTOR_WIDTH_ENV = "JAXTRACK_CPU_VECTOR_WIDTH"
 
 
