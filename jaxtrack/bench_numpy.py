@@ -17,7 +17,7 @@ Same algorithm, step by step (see :mod:`jaxtrack.plants.tracked` for the equatio
 * body velocities by the same linearly implicit Euler step ν⁺ = ν + h (I − h ∂a/∂ν)⁻¹ a(ν) under the driving force
   the crawler solve balanced; the 3×3 Jacobian ∂a/∂(v_x, v_y, φ̇) that JAX gets from ``jax.jacfwd`` is derived by
   hand (:func:`body_acceleration_and_jacobian`, checked against ``jax.jacfwd`` in ``tests/test_bench.py``) and the
-  system is solved by the same Cramer's rule;
+  system is solved in the same order (φ̇ by Cramer's rule, then v_y and v_x by substitution);
 * the same Gauss–Legendre quadrature of the skid-steering resistance, the same pose update at the mid-step heading;
 * the same sensors (floor-quantised encoders; gyro, accelerometer and 60 fps camera with per-rollout biases) and the
   same low-passed PI crawler-speed controller with conditional-integration anti-windup, in the engine's order
@@ -337,15 +337,17 @@ def body_acceleration_and_jacobian(c: PlantConstants, vx, vy, wz, driving_force)
 
 
 def _solve3(m, rhs):
-    """Solve the batched 3×3 systems m x = rhs by Cramer's rule (``m[i][j]``, ``rhs[i]`` (B,) arrays)."""
-    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = m
-    r0, r1, r2 = rhs
-    det = a0 * (b1 * c2 - b2 * c1) + a1 * (b2 * c0 - b0 * c2) + a2 * (b0 * c1 - b1 * c0)
-    # Columns: col0 = (a0, b0, c0), col1 = (a1, b1, c1), col2 = (a2, b2, c2).
-    x0 = r0 * (b1 * c2 - c1 * b2) + r1 * (c1 * a2 - a1 * c2) + r2 * (a1 * b2 - b1 * a2)
-    x1 = a0 * (r1 * c2 - r2 * b2) + b0 * (r2 * a2 - r0 * c2) + c0 * (r0 * b2 - r1 * a2)
-    x2 = a0 * (b1 * r2 - c1 * r1) + b0 * (c1 * r0 - a1 * r2) + c0 * (a1 * r1 - b1 * r0)
-    return x0 / det, x1 / det, x2 / det
+    """Solve the batched 3×3 systems m x = rhs (``m[i][j]``, ``rhs[i]`` (B,) arrays) as
+    ``jaxtrack.small_linalg.solve3_substituted``: x_2 by Cramer's rule, x_1 from the leading 2×2 block with x_2
+    substituted, x_0 from the first row."""
+    (a, b, c), (d, e, f), (g, h, i) = m
+    x, y, z = rhs
+    det = a * (e * i - f * h) + b * (f * g - d * i) + c * (d * h - e * g)
+    last = (a * (e * z - y * h) + b * (y * g - d * z) + x * (d * h - e * g)) / det
+    x_reduced, y_reduced = x - c * last, y - f * last
+    second = (a * y_reduced - d * x_reduced) / (a * e - b * d)
+    first = (x_reduced - b * second) / a
+    return first, second, last
 
 
 def plant_step(c: PlantConstants, state: PlantState, torque, dt) -> tuple[PlantState, PlantOutput]:

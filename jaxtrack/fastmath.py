@@ -1,5 +1,6 @@
 """Elementary functions that XLA:CPU vectorises: sin/cos by Cody–Waite reduction and Cephes polynomials, x^y for
-x > 0 as exp(y log x), and a faster float32 exp.
+x > 0 as exp(y log x), and a faster float32 exp; and :func:`computed_once`, which keeps XLA:CPU from repeating a
+shared expression in every kernel that reads it.
 
 Why: XLA:CPU (jaxlib 0.10.2) vectorises exp, log, tanh and expm1 along the batch but not sin, cos or pow. Measured on
 this project's 2-core Xeon, float32 arrays of 73,728 elements (the rover's (B, 3, 2, 48) quadrature nodes at B = 256),
@@ -32,6 +33,9 @@ Accuracy (``tests/test_fastmath.py``, against NumPy in float64 and float32):
 
 Both are differentiable: :func:`sincos` by a custom JVP (d sin = cos dx, d cos = −sin dx, reusing the pair), the
 power through exp and log.
+
+:func:`computed_once` is an exact identity (x divided by a run-time 1.0) that makes XLA:CPU compute a shared
+expression once instead of once per kernel that reads it.
 """
 
 from __future__ import annotations
@@ -171,3 +175,28 @@ def exp(x):
     if x.dtype != jnp.float32:
         return jnp.exp(x)
     return _exp_float32(x)
+
+
+def exact_one(positive):
+    """1.0 exactly, computed at run time as ``positive / positive`` (``positive`` > 0 and finite; NaN where it is
+    NaN or infinite), shaped like it and without a gradient: the divisor of :func:`computed_once`. Shape it like the
+    batch (under ``vmap``, a per-vehicle quantity): XLA rewrites a division by a broadcast scalar into a
+    multiplication by its reciprocal, which it would repeat like any other cheap operation."""
+    return jax.lax.stop_gradient(positive / positive)
+
+
+def computed_once(x, one):
+    """``x`` itself, computed in one kernel for all the kernels that read it (XLA:CPU).
+
+    XLA:CPU (jaxlib 0.10.2) builds one kernel per value that leaves a fusion and copies the whole expression of a
+    cheap operand (multiplies, adds, selects, the polynomials of :func:`exp`) into every kernel that reads it; it
+    has no multi-output fusion in the default pipeline (its ``xla_cpu_use_multi_output_fusion`` backend option
+    made the circle loop ~25 % slower). A floating-point division is "expensive" to its fusion pass and is computed
+    once, its result read back from memory. ``x / one``, with ``one`` the exact run-time 1.0 of :func:`exact_one`,
+    is such a division and returns x bitwise (−0, ±inf and NaN included; subnormals become zeros, as in every
+    XLA:CPU arithmetic operation, which flushes them); its derivative is dx
+    (``one`` carries none). Costs one division per element. Measured on the circle loop: the crawler bracket's
+    kink residuals (read by both bracket ends) and the driving forces (read by the body update and the outputs)
+    computed once, with :func:`jaxtrack.small_linalg.solve3_substituted`, ran 5-7 % faster (in-process alternation,
+    batch 4096, 2026-12-24)."""
+    return x / one

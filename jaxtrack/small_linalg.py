@@ -1,4 +1,4 @@
-"""Small dense linear algebra written out in scalars (elimination for n ≤ ~10, Cramer for 3×3, the 2×2 inverse), for
+"""Small dense linear algebra written out in scalars (elimination for n ≤ ~10, Cramer and Cramer-then-substitution for 3×3, the 2×2 inverse), for
 one vehicle's step under ``vmap``.
 
 Why not ``jnp.linalg.solve``/``inv``: on the CPU they call LAPACK (``getrf``) through an XLA custom call, which for a
@@ -131,3 +131,25 @@ def solve3(matrix, rhs):
     x1 = a * (y * i - f * z) + x * cofactor_b + c * (d * z - y * g)
     x2 = a * (e * z - y * h) + b * (y * g - d * z) + x * cofactor_c
     return x0 / det, x1 / det, x2 / det
+
+
+def solve3_substituted(matrix, rhs):
+    """Solve a 3×3 linear system, written out in scalars: the last unknown by Cramer's rule, the second from the
+    leading 2×2 block with it substituted (Cramer's rule on the 2×2), the first from the first row.
+
+    Same result as :func:`solve3` to rounding where the leading entry ``matrix[0][0]`` and the leading 2×2 minor
+    are well away from zero, as on a diagonally dominant matrix such as the plant step's I − h J (dissipative J):
+    there these are the pivots of Gaussian elimination without pivoting. What it saves under ``vmap`` on XLA:CPU:
+    each solution component is its own kernel, and a kernel recomputes every cheap entry expression it reads
+    (XLA:CPU does not fuse several outputs into one kernel). Cramer's rule reads all nine entries in each of the
+    three; here the second component reads the leading two rows and the third only the first row, with the
+    earlier components (the outputs of divisions, which XLA computes once) read back from memory.
+    """
+    (a, b, c), (d, e, f), (g, h, i) = [[matrix[r][col] for col in range(3)] for r in range(3)]
+    x, y, z = rhs[0], rhs[1], rhs[2]
+    det = a * (e * i - f * h) + b * (f * g - d * i) + c * (d * h - e * g)
+    last = (a * (e * z - y * h) + b * (y * g - d * z) + x * (d * h - e * g)) / det
+    x_reduced, y_reduced = x - c * last, y - f * last
+    second = (a * y_reduced - d * x_reduced) / (a * e - b * d)
+    first = (x_reduced - b * second) / a
+    return first, second, last

@@ -129,3 +129,44 @@ def test_float32_exp_within_an_ulp_and_its_ends():
     wide = jnp.asarray(np.linspace(-5.0, 5.0, 101))
     assert wide.dtype == jnp.float64
     np.testing.assert_array_equal(np.asarray(fastmath.exp(wide)), np.asarray(jnp.exp(wide)))
+
+
+def test_computed_once_is_exact_and_keeps_a_shared_expression_in_one_kernel():
+    """computed_once(x, exact_one(p)) is x bitwise (zeros of both signs, ±inf, NaN, the largest and smallest normal
+    numbers, float32 and float64), subnormals flushed to zero as by any XLA:CPU arithmetic (x times a run-time 1),
+    with derivative 1; compiled, an expression read by three kernels appears once instead of three times (XLA:CPU
+    copies a cheap operand's expression into each kernel that reads it: the reason for computed_once)."""
+    for dtype in (np.float32, np.float64):
+        info = np.finfo(dtype)
+        rng = np.random.default_rng(0)
+        x = np.concatenate([
+            np.array([0.0, -0.0, np.inf, -np.inf, np.nan, info.max, -info.max, info.tiny, -info.tiny, 1.0, -1.0]),
+            rng.normal(size=1000) * 10.0 ** rng.integers(-30, 30, 1000),
+            np.array([info.smallest_subnormal, -info.smallest_subnormal, info.tiny / 2]),
+        ]).astype(dtype)
+        positive = (np.abs(rng.normal(size=x.size)) + 1e-3).astype(dtype)
+        one = fastmath.exact_one(jnp.asarray(positive))
+        got = np.asarray(jax.jit(fastmath.computed_once)(jnp.asarray(x), one))
+        times_one = np.asarray(jax.jit(lambda a, b: a * b)(jnp.asarray(x), jnp.ones(x.size, dtype) + 0 * one))
+        normal = slice(0, x.size - 3)
+        assert got.dtype == dtype and np.array_equal(got[normal].view(np.uint8), x[normal].view(np.uint8))
+        assert np.array_equal(got.view(np.uint8), times_one.view(np.uint8))  # the subnormals: as XLA's own arithmetic
+    assert float(jax.grad(lambda v: fastmath.computed_once(v * v, fastmath.exact_one(v + 2.0)))(jnp.float32(1.5))) == 3.0
+
+    def chain(x):  # twenty multiply-adds, cheap enough for XLA to copy into every reader
+        t = x
+        for _ in range(20):
+            t = t * x + 1.0
+        return t
+
+    def readers(shared):
+        return lambda x: (lambda t: (t * 2.0 + x, t * 3.0 - x, t * t))(shared(x))
+
+    batch = jnp.linspace(0.0, 1.0, 1024, dtype=jnp.float32)
+
+    def multiplies(f):
+        return jax.jit(f).lower(batch).compile().as_text().count(" multiply(")
+
+    once = multiplies(readers(lambda x: fastmath.computed_once(chain(x), fastmath.exact_one(x + 1.0))))
+    repeated = multiplies(readers(chain))
+    assert repeated >= 3 * 20 and once <= 20 + 6, (once, repeated)

@@ -40,6 +40,23 @@ def test_solve3_matches_lapack_within_the_conditioning_bound():
         assert np.max(np.abs(x - reference)) <= bound, trial
 
 
+def test_solve3_substituted_matches_lapack_on_diagonally_dominant_systems():
+    # Its pivots are a_00 and the leading 2×2 minor (no pivoting): on matrices like the plant step's I − h J, whose
+    # diagonal is >= 1 and dominant, it is as accurate as elimination (the same bound as above), and it agrees with
+    # Cramer's rule to rounding.
+    rng = np.random.default_rng(2)
+    for trial in range(100):
+        a = np.eye(3) * (1.0 + rng.uniform(0.0, 5.0, 3)) + rng.normal(scale=0.3, size=(3, 3)) * (1 - np.eye(3))
+        b = rng.normal(size=3)
+        x = np.asarray(small_linalg.solve3_substituted(jnp.asarray(a, F64), jnp.asarray(b, F64)))
+        reference = np.linalg.solve(a, b)
+        bound = 16 * np.linalg.cond(a) * np.finfo(np.float64).eps * np.max(np.abs(reference))
+        assert np.max(np.abs(x - reference)) <= bound, trial
+        cramer = np.asarray(small_linalg.solve3(jnp.asarray(a, F64), jnp.asarray(b, F64)))
+        assert np.max(np.abs(x - cramer)) <= bound, trial
+        assert x[2] == cramer[2]  # the last unknown is Cramer's, operation for operation
+
+
 def test_solve_derivative_and_batching():
     rng = np.random.default_rng(1)
     a = jnp.asarray(rng.normal(size=(9, 9)) + 3 * np.eye(9), F64)

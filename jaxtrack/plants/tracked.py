@@ -592,12 +592,15 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         inverse_reach = 1.0 / reach
         inverse_far = 1.0 / (jnp.abs(ground_speed) + reach)
         ahead = ground_speed >= 0
+        # Both bracket ends read all three residuals below; computed once (fastmath.computed_once), not once in each
+        # end's kernel (185 operations each in the optimised program before, 2026-12-24).
+        one = fastmath.exact_one(reach)
         for kink, inverse in (
             (ground_speed - reach, jnp.where(ahead, inverse_reach, inverse_far)),
             (ground_speed + reach, jnp.where(ahead, inverse_far, inverse_reach)),
         ):
-            low, high = narrowed(kink, value_with(kink, inverse), low, high)
-        value_at_ground = value_without_traction(ground_speed)
+            low, high = narrowed(kink, fastmath.computed_once(value_with(kink, inverse), one), low, high)
+        value_at_ground = fastmath.computed_once(value_without_traction(ground_speed), one)
         low, high = narrowed(ground_speed, value_at_ground, low, high)
         band = 2.0 * (jnp.abs(crawler_speed) + reach_of_forces)
         # Warm start: the previous speed v (the previous sub-step's root, which moves by h times the crawler's
@@ -782,6 +785,10 @@ def step(params: TrackedParams, state: TrackedState, torque, dt,
     crawler_speed = jnp.stack(speeds)
     # The forces per crawler in scalars, stacked into (2,) only for the output (see the body update below).
     forces, slips = zip(*(driving_forces(params, speeds[i], ground_speed[i]) for i in range(2)))
+    # The body update and the outputs both read the forces: computed once (fastmath.computed_once) rather than once in
+    # each kernel that reads them.
+    one = fastmath.exact_one(1.0 + jnp.abs(speeds[0]))
+    forces = tuple(fastmath.computed_once(force, one) for force in forces)
     applied_force = jnp.stack([motor_force(params, torque[i], speeds[i]) for i in range(2)])
     driving_force, slip = jnp.stack(forces), jnp.stack(slips)
 
@@ -789,10 +796,15 @@ def step(params: TrackedParams, state: TrackedState, torque, dt,
     # re-evaluating F_dr at the new body velocity instead would create a momentum error of (∂F/∂v_g) a h per step.
     # The Jacobian is written out (:func:`_body_acceleration_and_jacobian`), entry by entry as scalars: ``jacfwd``
     # would batch the tangents into a 3-long trailing axis, which XLA:CPU vectorises along instead of the batch.
+    # The system I − h J is solved for φ̇ by Cramer's rule and for v_y, v_x by substitution
+    # (small_linalg.solve3_substituted; its pivots are ≥ 1 here: 1 − h J_00 ≥ 1 and the leading 2×2 minor
+    # (1 − h J_00)(1 − h J_11) + h² φ̇² ≥ 1, the rolling resistances' and the skid force's slopes J_00, J_11 being
+    # ≤ 0): each later component's kernel reads the earlier ones and fewer matrix entries, where Cramer's rule
+    # recomputed all nine entries in each of three kernels.
     velocity = tuple(state.body_velocity[i] for i in range(3))
     accel, jacobian, lateral = _body_acceleration_and_jacobian(params, velocity, forces, nodes)
     system = [[(1.0 if r == c else 0.0) - dt * jacobian[r][c] for c in range(3)] for r in range(3)]
-    v_x, v_y, yaw_rate = (v + dt * dv for v, dv in zip(velocity, small_linalg.solve3(system, accel)))
+    v_x, v_y, yaw_rate = (v + dt * dv for v, dv in zip(velocity, small_linalg.solve3_substituted(system, accel)))
     new_velocity = jnp.stack([v_x, v_y, yaw_rate])
 
     mid_heading = state.pose[2] + 0.5 * dt * yaw_rate
