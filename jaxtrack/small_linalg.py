@@ -1,5 +1,5 @@
-"""Small dense linear algebra written out in scalars (elimination for n ≤ ~10, Cramer and Cramer-then-substitution for 3×3, the 2×2 inverse), for
-one vehicle's step under ``vmap``.
+"""Small dense linear algebra written out in scalars (elimination for n ≤ ~10; for 3×3 Cramer's rule, and Cramer's
+rule for the last unknown then substitution; the 2×2 inverse), for one vehicle's step under ``vmap``.
 
 Why not ``jnp.linalg.solve``/``inv``: on the CPU they call LAPACK (``getrf``) through an XLA custom call, which for a
 batch of matrices splits the batch over XLA's intra-op thread pool and blocks its own thread until the pieces are
@@ -144,6 +144,9 @@ def solve3_substituted(matrix, rhs):
     (XLA:CPU does not fuse several outputs into one kernel). Cramer's rule reads all nine entries in each of the
     three; here the second component reads the leading two rows and the third only the first row, with the
     earlier components (the outputs of divisions, which XLA computes once) read back from memory.
+
+    ``matrix`` is indexable as ``matrix[r][c]`` and ``rhs[r]`` (arrays or nested sequences of scalars); returns the
+    solution as a tuple of three scalars (:func:`solve3`). The last unknown is Cramer's, operation for operation.
     """
     (a, b, c), (d, e, f), (g, h, i) = [[matrix[r][col] for col in range(3)] for r in range(3)]
     x, y, z = rhs[0], rhs[1], rhs[2]
