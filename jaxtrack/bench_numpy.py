@@ -17,7 +17,7 @@ Same algorithm, step by step (see :mod:`jaxtrack.plants.tracked` for the equatio
 * body velocities by the same linearly implicit Euler step ν⁺ = ν + h (I − h ∂a/∂ν)⁻¹ a(ν) under the driving force
   the crawler solve balanced; the 3×3 Jacobian ∂a/∂(v_x, v_y, φ̇) that JAX gets from ``jax.jacfwd`` is derived by
   hand (:func:`body_acceleration_and_jacobian`, checked against ``jax.jacfwd`` in ``tests/test_bench.py``) and the
-  system is solved in the same order (φ̇ by Cramer's rule, then v_y and v_x by substitution);
+  system is solved by the same ``jaxtrack.small_linalg.solve3_substituted`` (plain arithmetic, run here on NumPy arrays);
 * the same Gauss–Legendre quadrature of the skid-steering resistance, the same pose update at the mid-step heading;
 * the same sensors (floor-quantised encoders; gyro, accelerometer and 60 fps camera with per-rollout biases) and the
   same low-passed PI crawler-speed controller with conditional-integration anti-windup, in the engine's order
@@ -44,6 +44,7 @@ from jaxtrack.plants.tracked import (
     NEWTON_TOLERANCE_ULPS,
     NEWTON_UNROLL,
 )
+from jaxtrack.small_linalg import solve3_substituted
 from jaxtrack.terrain import series_switch
 
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(LATERAL_QUADRATURE_NODES)
@@ -336,20 +337,6 @@ def body_acceleration_and_jacobian(c: PlantConstants, vx, vy, wz, driving_force)
     return accel, jac, (lateral, d_lat_vy, d_lat_wz)
 
 
-def _solve3(m, rhs):
-    """Solve the batched 3×3 systems m x = rhs (``m[i][j]``, ``rhs[i]`` (B,) arrays) as
-    ``jaxtrack.small_linalg.solve3_substituted``: x_2 by Cramer's rule, x_1 from the leading 2×2 block with x_2
-    substituted, x_0 from the first row."""
-    (a, b, c), (d, e, f), (g, h, i) = m
-    x, y, z = rhs
-    det = a * (e * i - f * h) + b * (f * g - d * i) + c * (d * h - e * g)
-    last = (a * (e * z - y * h) + b * (y * g - d * z) + x * (d * h - e * g)) / det
-    x_reduced, y_reduced = x - c * last, y - f * last
-    second = (a * y_reduced - d * x_reduced) / (a * e - b * d)
-    first = (x_reduced - b * second) / a
-    return first, second, last
-
-
 def plant_step(c: PlantConstants, state: PlantState, torque, dt) -> tuple[PlantState, PlantOutput]:
     """One plant sub-step of ``dt`` [s] under torques (B, 2) [N m] (``jaxtrack.plants.tracked.step``)."""
     ground = ground_speed(c, state.vx, state.wz)
@@ -360,7 +347,8 @@ def plant_step(c: PlantConstants, state: PlantState, torque, dt) -> tuple[PlantS
     accel, jac, (lateral0, d_lat_vy, d_lat_wz) = body_acceleration_and_jacobian(c, vx, vy, wz, force)
     h = -dt
     system = tuple(tuple((1.0 if i == j else 0.0) + h * jac[i][j] for j in range(3)) for i in range(3))
-    dx, dy, dw = _solve3(system, accel)
+    # small_linalg.solve3_substituted is operator arithmetic only, so on (B,) NumPy arrays it runs in NumPy.
+    dx, dy, dw = solve3_substituted(system, accel)
     new_vx, new_vy, new_wz = vx + dt * dx, vy + dt * dy, wz + dt * dw
     mid_heading = state.phi + 0.5 * dt * new_wz
     cos_h, sin_h = np.cos(mid_heading), np.sin(mid_heading)
