@@ -487,9 +487,9 @@ def compiler_options(cpu_vector_width: int | str, loop=None) -> dict | None:
     if cpu_vector_width not in CPU_VECTOR_WIDTHS:
         raise ConfigError(f"--cpu-vector-width: {cpu_vector_width} is not one of {AUTO_WIDTH}, "
                           f"{', '.join(map(str, CPU_VECTOR_WIDTHS))}")
-    options = {**(engine.plant_compile_options(loop) if loop is not None else {}),
-               **(engine.width_options(cpu_vector_width) or {})}
-    return options or None
+    if loop is None:
+        return engine.width_options(cpu_vector_width)
+    return engine.compiler_options(loop, cpu_vector_width)
 
 
 def vector_width_of(options: dict | None) -> int:

@@ -256,10 +256,12 @@ def plant_compile_options(loop) -> dict:
     return {**dict(CPU_COMPILE_OPTIONS), **dict(getattr(loop.plant, "cpu_compile_options", ()))}
 
 
-def compiler_options(loop) -> dict | None:
+def compiler_options(loop, width: int | None = None) -> dict | None:
     """XLA compile options of the programs of ``loop``: :func:`plant_compile_options` and :func:`width_options`
-    of :func:`cpu_vector_width`; None where both are empty (XLA's defaults)."""
-    options = {**plant_compile_options(loop), **(width_options(cpu_vector_width(loop)) or {})}
+    of ``width`` [bits] (default :func:`cpu_vector_width` of ``loop``; 0: XLA's default width); None where both are
+    empty (XLA's defaults)."""
+    width = cpu_vector_width(loop) if width is None else width
+    options = {**plant_compile_options(loop), **(width_options(width) or {})}
     return options or None
 
 
