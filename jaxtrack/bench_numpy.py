@@ -49,7 +49,8 @@ from jaxtrack.terrain import series_switch
 
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(LATERAL_QUADRATURE_NODES)
 # f(a) = Σ_k c_k a^k, k = 1..8 (jaxtrack.terrain._shear_fraction_positive), and f'(a) = Σ_k k c_k a^(k−1), below
-# jaxtrack.terrain.series_switch(dtype) (0.5 in float32, 0.1 in float64).
+# jaxtrack.terrain.series_switch(dtype) (ln(2)/2 in float32, where the JAX loop takes the same series as a P(−a)
+# from its exp's polynomial, the same function to float32 rounding; 0.1 in float64).
 _SERIES = [1 / 2, -1 / 6, 1 / 24, -1 / 120, 1 / 720, -1 / 5040, 1 / 40320, -1 / 362880]
 _SERIES_DERIVATIVE = [(k + 1) * c for k, c in enumerate(_SERIES)]
 

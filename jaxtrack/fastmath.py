@@ -145,15 +145,25 @@ EXP_RANGE = (-87.0, 88.0)  # float32 arguments whose 2^k stays a normal number; 
 # leaves float32's normal numbers at −87.34 and overflows at 88.72: both ends are cut short by under a unit)
 
 
-@jax.custom_jvp
-def _exp_float32(x):
+def exp_parts_float32(x):
+    """The pieces of Cephes ``expf`` for float32 ``x`` (any shape): (k, r, P, 2^k) with x = k ln 2 + r (x clipped to
+    :data:`EXP_RANGE`, k a whole float, |r| ≤ ln(2)/2) and e^r = 1 + r + r² P(r), so e^x = (1 + r + r² P) 2^k.
+    Where k = 0 (|x| < ln(2)/2), r is x exactly and P(x) = (e^x − 1 − x)/x² to float32 precision: callers that need
+    e^x − 1 or (e^x − 1 − x)/x² there take it without the cancellation of e^x − 1
+    (:func:`jaxtrack.terrain.shear_fraction_and_slope_positive`)."""
     clamped = jnp.clip(x, *EXP_RANGE)
     k = jnp.round(clamped * np.float32(1.4426950408889634))
     r = clamped - k * np.float32(_EXP_LN2_PARTS[0])
     r = r - k * np.float32(_EXP_LN2_PARTS[1])
     polynomial = _horner(tuple(np.float32(c) for c in _EXP_COEFFICIENTS), r)
-    mantissa = polynomial * (r * r) + r + np.float32(1.0)
     scale = jax.lax.bitcast_convert_type((k.astype(jnp.int32) + 127) << 23, jnp.float32)
+    return k, r, polynomial, scale
+
+
+@jax.custom_jvp
+def _exp_float32(x):
+    _, r, polynomial, scale = exp_parts_float32(x)
+    mantissa = polynomial * (r * r) + r + np.float32(1.0)
     value = mantissa * scale
     value = jnp.where(x > EXP_RANGE[1], np.float32(np.inf), value)
     return jnp.where(x < EXP_RANGE[0], np.float32(0.0), value)

@@ -7,7 +7,8 @@ j(x) = λ x, and Janosi–Hanamoto's law τ = τ_max (1 − e^(−j/K)) integrat
     F = N μ f(a),   f(a) = 1 − (1 − e^(−a)) / a,   a = λ L / K.
 
 ``f`` is extended as an odd function of the slip (a skidding track pushes backwards with the same law). It is 0/0 at
-a = 0; below a switch the Taylor series f(a) = Σ_k (−1)^(k+1) a^k / (k+1)!, to k = 8, is used, and both branches
+a = 0; below a switch its Taylor series f(a) = Σ_k (−1)^(k+1) a^k / (k+1)! is used (to k = 8; in float32 a form of
+it without a polynomial of its own, below), and both branches
 are evaluated on safe arguments (the "double where" trick) so that the value *and* the gradient are exact and finite
 at zero slip: f(0) = 0, f'(0) = 1/2, hence dF/dλ(0) = N μ L / (2K).
 
@@ -15,19 +16,28 @@ The switch and the closed form's e^(−a) − 1 depend on the precision (:func:`
 
 - float64: switch at |a| = 0.1, ``expm1``; the series' truncation is below 1e-14 relative (the first omitted term
   over f ≈ a/2 is 2 a⁸/10! ≈ 6e-15 at the switch).
-- float32: switch at |a| = 0.5 and e^(−a) − 1 as :func:`jaxtrack.fastmath.exp` minus one. At the switch the first
-  omitted term is 2.5e-9 of f (2.7e-8 of f' for the slope), below float32's ulp of 6e-8, and above it
-  e^(−a) ≤ 0.61 keeps the subtraction's rounding within an ulp of the O(1) terms, as ``expm1`` did. XLA:CPU's
-  float32 ``expm1`` took 3.3 cycles per element on the project's Zen 5 VM against 1.0 for that exp and 0.03 for
-  a multiply-add; the circle loop, with its ~100 shear fractions per control step in the crawler Newton solves,
-  ran ~3 % faster (nine in-process alternating rounds, batch 4096, 2026-12-24). From 17:35 to 18:40 UTC that day
-  float32 used the switch at 0.1 with five terms; before, the float64 rule.
+- float32 (since 2026-12-25, :func:`_fraction_and_slope_float32`): one Cephes exp of −a
+  (:func:`jaxtrack.fastmath.exp_parts_float32`, −a = k ln 2 + r, e^r = 1 + r + r² P(r)) gives both branches. Below
+  the switch ln(2)/2 the reduction takes k = 0 and r = −a exactly, so e^(−a) − 1 = −a + a² P(−a) and
+  f = a P(−a), f' = 1 − (1 + a) P(−a): the series in the exp's own minimax polynomial, within 2 ulps relative
+  (tested), with no second polynomial; above it the closed form with e^(−a) − 1 from the same pieces, within
+  4 ulps of the O(1) terms, absolute (e^(−a) ≤ 0.71 there; tested). ``jax.grad`` of f takes f' from the same
+  evaluation (a custom JVP). The crawler Newton iteration went from 156 to 124 counted operations and the circle
+  loop ran ×1.06–1.08 faster (in-process alternation with the version below, 14 rounds each in two runs, batch
+  4096, two host devices, 2026-12-25). Before: the Taylor series of f and of f' to |a| = 0.5 (eight terms each;
+  the first omitted term 2.5e-9 of f there) and e^(−a) − 1 as :func:`jaxtrack.fastmath.exp` minus one above it
+  (XLA:CPU's float32 ``expm1`` took 3.3 cycles per element on the project's Zen 5 VM against 1.0 for that exp;
+  ~3 % of the circle loop, 2026-12-24); from 17:35 to 18:40 UTC on 2026-12-24 the switch at 0.1 with five terms;
+  before that, the float64 rule.
+- Narrower dtypes (float16, bfloat16): the series to |a| = 0.5 and e^(−a) − 1 as ``jnp.exp`` minus one.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from jaxtrack import fastmath
@@ -38,20 +48,30 @@ _SERIES_COEFFICIENTS = (1 / 2, -1 / 6, 1 / 24, -1 / 120, 1 / 720, -1 / 5040, 1 /
 
 
 def series_switch(dtype) -> float:
-    """|a| below which f takes its Taylor series: 0.1 in float64, 0.5 in float32 and narrower (module docstring)."""
-    return 0.5 if jnp.finfo(dtype).bits <= 32 else 0.1
+    """|a| below which f takes its small-argument form: the Taylor series to |a| = 0.1 in float64 (and in dtypes
+    narrower than float32, to 0.5); in float32 a P(−a) with the exp's own polynomial, below ln(2)/2, where the exp
+    needs no range reduction (module docstring)."""
+    bits = jnp.finfo(dtype).bits
+    if bits == 32:
+        return _FLOAT32_SWITCH
+    return 0.5 if bits < 32 else 0.1
+
+
+# Where Cephes expf's range reduction of −a takes k = round(−a log₂e) = 0: a log₂e ≤ 1/2 (round half to even).
+_FLOAT32_SWITCH = 0.5 * math.log(2.0)
 
 
 def _exp_minus_one(x):
-    """e^x − 1 for the closed branch's x = −a ≤ −(the switch): ``expm1`` in float64, exp − 1 in float32."""
+    """e^x − 1 for the closed branch's x = −a ≤ −(the switch): ``expm1`` in float64, exp − 1 in narrower dtypes."""
     if jnp.finfo(x.dtype).bits <= 32:
         return fastmath.exp(x) - 1.0
     return jnp.expm1(x)
 
 
 def _branches(a):
-    """(small, a_series, series, a_closed) of f(a), a >= 0: which elements take the series, the safe arguments of
-    both branches (the "double where"), and the series value in Horner form."""
+    """(small, a_series, series, a_closed) of f(a), a >= 0, in float64 (and dtypes narrower than float32): which
+    elements take the series, the safe arguments of both branches (the "double where"), and the series value in
+    Horner form."""
     small = a < series_switch(a.dtype)
     a_series = jnp.where(small, a, 0.0)
     series = jnp.zeros_like(a_series)
@@ -60,8 +80,41 @@ def _branches(a):
     return small, a_series, series, jnp.where(small, 1.0, a)
 
 
+def _fraction_and_slope_float32(a):
+    """f(a) and f'(a) for float32 a >= 0, from one Cephes exp of −a (:func:`jaxtrack.fastmath.exp_parts_float32`:
+    −a = k ln 2 + r, e^r = 1 + r + r² P(r)).
+
+    Where k = 0 (a < ln(2)/2), r = −a exactly and e^(−a) − 1 = −a + a² P(−a), so f = 1 + (e^(−a) − 1)/a = a P(−a)
+    and f' = −(e^(−a) − 1 + f)/a = 1 − (1 + a) P(−a): the series of f in the exp's own minimax polynomial, with no
+    cancellation and no second polynomial. Elsewhere the closed form, f = 1 + e/a and f' = −(e + f)/a with
+    e = e^(−a) − 1 from the same pieces. One polynomial and one divide per element, where the Taylor series of f
+    and of f' below 0.5 took two more polynomials of eight terms besides the exp (the crawler Newton iteration:
+    156 counted operations before, 2026-12-25)."""
+    k, r, polynomial, scale = fastmath.exp_parts_float32(-a)
+    small = k == 0
+    em1 = (polynomial * (r * r) + r + 1.0) * scale - 1.0
+    inverse = 1.0 / jnp.where(small, 1.0, a)
+    closed = 1.0 + em1 * inverse
+    closed_slope = -(em1 + closed) * inverse
+    return jnp.where(small, a * polynomial, closed), jnp.where(small, 1.0 - (1.0 + a) * polynomial, closed_slope)
+
+
+@jax.custom_jvp
+def _shear_fraction_positive_float32(a):
+    return _fraction_and_slope_float32(a)[0]
+
+
+@_shear_fraction_positive_float32.defjvp
+def _shear_fraction_positive_float32_jvp(primals, tangents):
+    (a,), (da,) = primals, tangents
+    value, slope = _fraction_and_slope_float32(a)
+    return value, slope * da
+
+
 def _shear_fraction_positive(a):
     """f(a) for a >= 0 (dimensionless), exact value and gradient at a = 0."""
+    if a.dtype == jnp.float32:
+        return _shear_fraction_positive_float32(a)
     small, _, series, a_closed = _branches(a)
     closed = 1.0 + _exp_minus_one(-a_closed) / a_closed
     return jnp.where(small, series, closed)
@@ -69,9 +122,12 @@ def _shear_fraction_positive(a):
 
 def shear_fraction_and_slope_positive(a):
     """f(a) and f'(a) for a >= 0 (dimensionless, any shape), written out: what ``jax.jvp`` of
-    :func:`_shear_fraction_positive` gives, to rounding, in fewer operations (one divide instead of the quotient
-    rule's four; for Newton iterations, :func:`jaxtrack.plants.tracked._crawler_problem`). Series below the switch:
-    f'(a) = Σ_k k c_k a^(k−1); closed form above, with e = e^(−a) − 1: f = 1 + e/a, f' = −(e + f)/a."""
+    :func:`_shear_fraction_positive` gives, to rounding, in fewer operations (for Newton iterations,
+    :func:`jaxtrack.plants.tracked._crawler_problem`). float32: :func:`_fraction_and_slope_float32`. Other dtypes:
+    series below the switch, f'(a) = Σ_k k c_k a^(k−1); closed form above, with e = e^(−a) − 1: f = 1 + e/a,
+    f' = −(e + f)/a (one divide instead of the quotient rule's four)."""
+    if a.dtype == jnp.float32:
+        return _fraction_and_slope_float32(a)
     small, a_series, series, a_closed = _branches(a)
     series_slope = jnp.zeros_like(a_series)
     for k in range(len(_SERIES_COEFFICIENTS), 1, -1):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from jaxtrack.errors import ParameterError
-from jaxtrack.terrain import SURFACES, shear_fraction, surface, track_traction
+from jaxtrack.terrain import SURFACES, series_switch, shear_fraction, surface, track_traction
 
 try:
     import mpmath
@@ -143,12 +143,12 @@ def test_float32_value_and_gradient_finite_and_accurate():
     eps = float(np.finfo(np.float32).eps)
     for a, value, slope in zip(args, values, slopes):
         ref_value, ref_slope = reference_fraction(float(a))
-        # Series branch (|a| below float32's switch at 0.5): a few ulps, relative. Closed branch: f = 1 + e/a with
+        # Small branch (|a| below float32's switch at ln(2)/2): a few ulps, relative. Closed branch: f = 1 + e/a with
         # e = e^(−a) − 1 cancels, so its error is a few ulps of the O(1) terms, absolute: ≤ 4 eps for f and
         # ≤ 4 eps/|a| for f' = −e^(−a)/a − e/a² (the test below). With the switch at 0.1 (until 2026-12-24) the
         # closed form at a = 0.1 was 1.8e-7 (f) and 2.8e-6 (f') off, 4e-6 and 6e-6 relative; float64 does not have
         # this issue (test above, 1e-14).
-        closed = abs(float(a)) >= 0.5
+        closed = abs(float(a)) >= series_switch(jnp.float32)
         assert abs(value - ref_value) <= 1e-6 * abs(ref_value) + (4 * eps if closed else 0.0)
         assert abs(slope - ref_slope) <= 1e-6 * abs(ref_slope) + (4 * eps / abs(float(a)) if closed else 0.0)
     # The track law itself in float32 at zero slip: value 0, slope μ N L / (2K).
@@ -158,14 +158,17 @@ def test_float32_value_and_gradient_finite_and_accurate():
     assert float(slope) == pytest.approx(MU * N * L / (2 * K), rel=1e-6)
 
 
-def test_float32_series_branch_within_an_ulp():
-    # In float32 the series runs to |a| = 0.5 (jaxtrack.terrain.series_switch): its first omitted term is 2.5e-9 of f
-    # there (2.7e-8 of f'), below an ulp. Over the whole branch value and slope (f' through jax.grad of the series,
-    # and the Newton's written-out pair) stay within 2 ulps of the reference, relative.
-    from jaxtrack.terrain import series_switch, shear_fraction_and_slope_positive
+def test_float32_small_branch_within_two_ulps():
+    # In float32, below the switch ln(2)/2 (where Cephes expf needs no range reduction, jaxtrack.terrain.series_switch)
+    # f = a P(−a) and f' = 1 − (1 + a) P(−a) with the exp's own polynomial P: no cancellation, so value and slope
+    # (f' through jax.grad, the custom JVP, and the Newton's written-out pair) stay within 2 ulps of the reference,
+    # relative (measured 2026-12-25: 0.95 and 1.57 ulps over 3,000 points).
+    from jaxtrack.terrain import shear_fraction_and_slope_positive
 
-    assert series_switch(jnp.float32) == 0.5 and series_switch(jnp.float64) == 0.1
-    args = np.geomspace(1e-8, 0.4999999, 400).astype(np.float32)
+    assert series_switch(jnp.float32) == pytest.approx(0.5 * math.log(2.0), rel=1e-15)
+    assert series_switch(jnp.float64) == 0.1
+    switch = np.float32(series_switch(jnp.float32))
+    args = np.geomspace(1e-8, np.nextafter(switch, np.float32(0)), 400).astype(np.float32)
     values = np.asarray(shear_fraction(jnp.asarray(args)))
     slopes = np.asarray(jax.vmap(jax.grad(shear_fraction))(jnp.asarray(args)))
     written_value, written_slope = (np.asarray(x) for x in shear_fraction_and_slope_positive(jnp.asarray(args)))
@@ -174,14 +177,18 @@ def test_float32_series_branch_within_an_ulp():
     for computed, column in ((values, 0), (slopes, 1), (written_value, 0), (written_slope, 1)):
         assert computed.dtype == np.float32
         assert np.max(np.abs(computed - reference[:, column]) / np.abs(reference[:, column])) <= 2 * eps
+    # The value function and its gradient are the written-out pair, bitwise (one evaluation for both).
+    assert np.array_equal(values, written_value) and np.array_equal(slopes, written_slope)
 
 
 def test_float32_closed_branch_within_a_few_ulps_of_the_order_one_terms():
-    # Above the switch f = 1 + e/a and f' = −(e + f)/a with e = exp(−a) − 1 (jaxtrack.fastmath.exp): the error is
-    # rounding of the O(1) terms, ≤ 4 ulps of 1 for f and ≤ 4 ulps / a for f', over 0.5 ≤ a ≤ 100.
+    # Above the switch f = 1 + e/a and f' = −(e + f)/a with e = exp(−a) − 1 (jaxtrack.fastmath.exp_parts_float32):
+    # the error is rounding of the O(1) terms, ≤ 4 ulps of 1 for f and ≤ 4 ulps / a for f', over ln(2)/2 ≤ a ≤ 100
+    # (measured 2026-12-25: 1.36 ulps and 1.76 ulps / a at the switch).
     from jaxtrack.terrain import shear_fraction_and_slope_positive
 
-    args = np.geomspace(0.5, 100.0, 400).astype(np.float32)
+    args = np.geomspace(series_switch(jnp.float32), 100.0, 400).astype(np.float32)
+    args[0] = np.nextafter(np.float32(series_switch(jnp.float32)), np.float32(1))
     values = np.asarray(shear_fraction(jnp.asarray(args)))
     slopes = np.asarray(jax.vmap(jax.grad(shear_fraction))(jnp.asarray(args)))
     written_value, written_slope = (np.asarray(x) for x in shear_fraction_and_slope_positive(jnp.asarray(args)))
@@ -191,6 +198,23 @@ def test_float32_closed_branch_within_a_few_ulps_of_the_order_one_terms():
         assert np.all(np.abs(computed - reference[:, 0]) <= 4 * eps)
     for computed in (slopes, written_slope):
         assert np.all(np.abs(computed - reference[:, 1]) <= 4 * eps / args)
+
+
+def test_float32_switch_is_where_the_exp_reduces_its_argument():
+    # The small branch is taken exactly where Cephes expf's k = round(−a log₂e) is 0 (r = −a exactly there), and the
+    # two branches meet at the switch within the closed branch's bound.
+    from jaxtrack import fastmath
+    from jaxtrack.terrain import shear_fraction_and_slope_positive
+
+    switch = np.float32(series_switch(jnp.float32))
+    around = np.array([np.nextafter(switch, np.float32(0)), switch, np.nextafter(switch, np.float32(1))], np.float32)
+    k, r, _, _ = (np.asarray(x) for x in fastmath.exp_parts_float32(-jnp.asarray(around)))
+    assert list(k) == [0.0, 0.0, -1.0] and r[0] == -around[0] and r[1] == -around[1]
+    value, slope = (np.asarray(x) for x in shear_fraction_and_slope_positive(jnp.asarray(around)))
+    reference = np.array([reference_fraction(float(a)) for a in around])
+    eps = float(np.finfo(np.float32).eps)
+    assert np.all(np.abs(value - reference[:, 0]) <= 2 * eps * reference[:, 0] + (0, 0, 4 * eps))
+    assert np.all(np.abs(slope - reference[:, 1]) <= 2 * eps * reference[:, 1] + (0, 0, 4 * eps / around[2]))
 
 
 def test_surface_presets_and_unknown_name():
