@@ -38,13 +38,49 @@ def test_symmetric_tvnn_is_mirror_invariant_odd_and_the_average_of_the_four_eval
     mirrored = x[:, [1, 0, 2, 4, 3]]
     value = tvnn.apply_symmetric(params, x)
     assert np.max(np.abs(np.asarray(tvnn.apply(params, x) - tvnn.apply(params, mirrored)))) > 1e-3  # f is not
-    np.testing.assert_allclose(tvnn.apply_symmetric(params, mirrored), value, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(tvnn.apply_symmetric(params, -x), -value, rtol=0, atol=1e-15)
+    # exactly, not only to rounding: P swaps the units' u and w, −x negates both (tvnn.apply_symmetric)
+    np.testing.assert_array_equal(tvnn.apply_symmetric(params, mirrored), value)
+    np.testing.assert_array_equal(tvnn.apply_symmetric(params, -x), -value)
     assert float(tvnn.apply_symmetric(params, jnp.zeros(5, jnp.float64))) == 0.0
     by_hand = 0.25 * (tvnn.apply(params, x) + tvnn.apply(params, mirrored) - tvnn.apply(params, -x)
                       - tvnn.apply(params, -mirrored))
-    # one wider network with the standardisation folded in (tvnn.symmetric_layers): the same sum, other rounding
+    # the standardisation folded into the hidden layer, unit by unit: the same sum, other rounding
     np.testing.assert_allclose(value, by_hand, rtol=0, atol=1e-14 * float(np.max(np.abs(by_hand))))
+    # and the one wider network its derivatives come from (tvnn.symmetric_layers)
+    np.testing.assert_allclose(tvnn._symmetric_matmul(params, x), value, rtol=0,
+                               atol=1e-14 * float(np.max(np.abs(by_hand))))
+
+
+def test_symmetric_tvnn_derivatives_are_exact():
+    """apply_symmetric's custom JVP (the wider network's derivatives, with symbolic zeros for what is not
+    differentiated) against central differences of its own value in float64: with respect to the features, to the
+    network's weights, and both in forward mode; the value under jax.jvp is the wider network's."""
+    params = tvnn.init(jax.random.key(3), input_mean=[0.3, -0.2, 0.1, 0.05, -0.04], input_scale=[2.0, 3.0, 0.5, 0.2,
+                       0.3], output_mean=0.02, output_scale=0.4, dtype=jnp.float64)
+    x = jax.random.normal(jax.random.key(4), (16, 5), jnp.float64) * jnp.asarray([20.0, 20.0, 1.0, 0.3, 0.3])
+    direction = jax.random.normal(jax.random.key(5), x.shape, jnp.float64)
+    step = 1e-6
+
+    def along(f, point, tangent):
+        return (f(point + step * tangent) - f(point - step * tangent)) / (2 * step)
+
+    loss = lambda z: jnp.sum(jnp.sin(tvnn.apply_symmetric(params, z)))  # noqa: E731
+    gradient = jax.grad(loss)(x)
+    np.testing.assert_allclose(jnp.sum(gradient * direction), along(loss, x, direction), rtol=1e-8)
+    weights = params.network
+    tangent = jax.tree.map(lambda w: jax.random.normal(jax.random.key(6), w.shape, w.dtype), weights)
+    by_weights = lambda n: jnp.sum(jnp.sin(tvnn.apply_symmetric(params._replace(network=n), x)))  # noqa: E731
+    weight_gradient = jax.grad(by_weights)(weights)
+    directional = sum(jnp.sum(g * t) for g, t in zip(jax.tree.leaves(weight_gradient), jax.tree.leaves(tangent)))
+    shifted = lambda sign: by_weights(jax.tree.map(lambda w, t: w + sign * step * t, weights, tangent))  # noqa: E731
+    np.testing.assert_allclose(directional, (shifted(1.0) - shifted(-1.0)) / (2 * step), rtol=1e-7)
+    value, forward = jax.jvp(lambda n, z: tvnn.apply_symmetric(params._replace(network=n), z), (weights, x),
+                             (tangent, direction))
+    np.testing.assert_array_equal(value, tvnn._symmetric_matmul(params, x))
+    both = along(lambda s: tvnn.apply_symmetric(
+        params._replace(network=jax.tree.map(lambda w, t: w + (s - 1.0) * t, weights, tangent)), x + (s - 1.0) * direction),
+        jnp.float64(1.0), jnp.float64(1.0))
+    np.testing.assert_allclose(forward, both, rtol=1e-7, atol=1e-12)
 
 
 def test_with_the_symmetric_tvnn_the_mirrored_circle_is_the_mirror_image():

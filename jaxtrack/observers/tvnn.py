@@ -12,12 +12,15 @@ trained end to end through the closed loop.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from jaxtrack import fastmath
 
 FEATURES = ("motor_velocity_right", "motor_velocity_left", "accel_x", "dob_right", "dob_left")
 HIDDEN_UNITS = 15
@@ -80,6 +83,7 @@ def symmetric_layers(params: TVNNParams):
     return kernel, jnp.tile(offset, 4), jnp.concatenate([output, output, -output, -output])
 
 
+@jax.custom_jvp
 def apply_symmetric(params: TVNNParams, features):
     """v̂_x [m/s] of :func:`apply` made mirror-invariant and odd by averaging over the plant's symmetries:
     ¼ [f(x) + f(Px) − f(−x) − f(−Px)], P swapping right and left (θ̇_r ↔ θ̇_l, τ̂_r ↔ τ̂_l; a_x unchanged).
@@ -91,11 +95,73 @@ def apply_symmetric(params: TVNNParams, features):
     by construction for any weights. For a target with both symmetries and an input distribution invariant under
     them it is an orthogonal projection, so its mean-square error is never larger than the network's own.
 
-    Computed as one wider network (:func:`symmetric_layers`): one (…, 5) × (5, 60) product and 60 tanh per call,
-    instead of four passes of the 15-unit network (measured on the circle loop at batch 4096, float32, two host
-    devices: the four stacked passes cost 7 % of its forward rate)."""
+    Evaluated (:func:`_symmetric_elementwise`) on raw features with the standardisation folded into the hidden
+    layer (:func:`symmetric_layers`' A and d): for each hidden unit k, u = (A x)_k and w = (A P x)_k once, and
+    ¼ s o_k [(tanh(d_k + u) − tanh(d_k − u)) + (tanh(d_k + w) − tanh(d_k − w))], summed over k (the output bias
+    and mean cancel). So written the value is exactly odd (x → −x negates u and w) and exactly mirror-invariant
+    (P swaps u and w), not only to rounding, and every operation is elementwise in the batch: XLA:CPU computes the
+    60 tanh and their sum in one kernel, where the wider network's (…, 5) × (5, 60) product wrote a (B, 60) array
+    that a tanh kernel read back (1.7 cycles per hidden unit on the project's Zen 5 VM at batch 2048 against
+    0.3 for a tanh alone; the circle loop ran ×1.20–1.23 faster at batch 4096, in-process alternation,
+    2026-12-25).
+
+    Derivatives (a custom JVP) are those of :func:`_symmetric_matmul`, the same function as that wider network:
+    differentiated, the elementwise form's 60 tanh are read by the sum and by their derivatives, two kernels, and
+    XLA:CPU writes each to memory on its own (the 20 s circle rollout's gradient at batch 64 took 1.62 s against
+    1.39 s). Under ``jax.grad`` or ``jax.jvp`` the value is therefore the matmul form's, which differs from the
+    plain evaluation's by rounding (summation order) only."""
+    return _symmetric_elementwise(params, features)
+
+
+def _symmetric_elementwise(params: TVNNParams, features):
+    """:func:`apply_symmetric`'s value, unit by unit (its docstring); features (..., 5) -> (...)."""
+    layers = params.network["params"]
+    weights, biases = layers["hidden"]["kernel"], layers["hidden"]["bias"]
+    scaled = weights / params.input_scale[:, None]
+    offset = biases - (params.input_mean / params.input_scale) @ weights
+    output = 0.25 * params.output_scale * layers["output"]["kernel"][:, 0]
+    inputs = [features[..., i] for i in range(weights.shape[0])]
+    mirrored = [inputs[i] for i in _MIRROR]
+    total = None
+    for k in range(weights.shape[1]):
+        u = functools.reduce(jnp.add, [scaled[i, k] * inputs[i] for i in range(len(inputs))])
+        w = functools.reduce(jnp.add, [scaled[i, k] * mirrored[i] for i in range(len(inputs))])
+        d = offset[k]
+        term = output[k] * ((jnp.tanh(d + u) - jnp.tanh(d - u)) + (jnp.tanh(d + w) - jnp.tanh(d - w)))
+        total = term if total is None else total + term
+    # One kernel computes the sum (and its 60 tanh) for all its readers: a sum read by two kernels would be computed
+    # in each, and XLA:CPU then writes every tanh to memory rather than compute it twice.
+    return fastmath.computed_once(total, fastmath.exact_one(1.0 + jnp.abs(total)))
+
+
+def _symmetric_matmul(params: TVNNParams, features):
+    """:func:`apply_symmetric` as one 5 → 60 tanh → 1 network (:func:`symmetric_layers`); features (..., 5)."""
     kernel, bias, output = symmetric_layers(params)
     return jnp.tanh(features @ kernel + bias) @ output
+
+
+def _is_symbolic_zero(tangent) -> bool:
+    return isinstance(tangent, jax.custom_derivatives.SymbolicZero)
+
+
+def _apply_symmetric_jvp(primals, tangents):
+    # Symbolic zeros: a loop differentiated with respect to its gains (jaxtrack tune) passes zero tangents for
+    # every network parameter, which instantiated would cost a (B, 5) x (5, 60) product of zeros per call.
+    params, features = primals
+    d_params, d_features = tangents
+    if all(_is_symbolic_zero(t) for t in jax.tree.leaves(d_params, is_leaf=_is_symbolic_zero)):
+        if _is_symbolic_zero(d_features):
+            value = _symmetric_matmul(params, features)
+            return value, jnp.zeros_like(value)
+        return jax.jvp(lambda x: _symmetric_matmul(params, x), (features,), (d_features,))
+    d_params = jax.tree.map(lambda t, p: jnp.zeros_like(p) if _is_symbolic_zero(t) else t, d_params, params,
+                            is_leaf=_is_symbolic_zero)
+    if _is_symbolic_zero(d_features):
+        return jax.jvp(lambda p: _symmetric_matmul(p, features), (params,), (d_params,))
+    return jax.jvp(_symmetric_matmul, (params, features), (d_params, d_features))
+
+
+apply_symmetric.defjvp(_apply_symmetric_jvp, symbolic_zeros=True)
 
 
 def astype(params: TVNNParams, dtype) -> TVNNParams:
