@@ -45,6 +45,13 @@ loop overhead; on 2026-12-24, once the Newton started from the previous speed an
 of 1 became the faster choice, ``tracked.NEWTON_UNROLL``); carrying (speed, low, high, done) stacked in one array (3-4x slower: XLA then recomputes the residual
 for every stacked output); fast-math divides (``--xla_cpu_fast_math_honor_division=false``), within the VM's noise.
 
+Profile of 2026-12-25 (Zen 5 VM, one host device, batch 2048, the same per-thunk trace): the control step's
+largest kernel was the symmetric TVNN's hidden tanh, 80 µs per control step for its (2048, 60) array (1.7 cycles
+per hidden unit against 0.3 for a tanh alone), plus its three products through YNNPACK (~45 µs); evaluated unit by
+unit in one kernel (:func:`jaxtrack.observers.tvnn.apply_symmetric`) it is ~30 µs, and the circle loop ran ×1.2
+faster at batch 4096. The loop's time per control step and device grows as ~30–90 µs + 0.34–0.37 µs per rollout
+from batch 1024 to 16384: compute, not the per-thunk cost, sets the rate at these batches.
+
 Arithmetic (:func:`circle_work`, :mod:`jaxtrack.bench_work`; printed after the table): one circle control step of
 one rollout is ~35,300 elementwise arithmetic operations (3,800 of them divides) and ~380 transcendentals, counted
 on the jaxpr with value numbering and the Newton loop at the 9.6 iterations of a 4096-batch (39,600 at the 12
