@@ -49,8 +49,8 @@ Profile of 2026-12-25 (Zen 5 VM, one host device, batch 2048, the same per-thunk
 largest kernel was the symmetric TVNN's hidden tanh, 80 µs per control step for its (2048, 60) array (1.7 cycles
 per hidden unit against 0.3 for a tanh alone), plus its three products through YNNPACK (~45 µs); evaluated unit by
 unit in one kernel (:func:`jaxtrack.observers.tvnn.apply_symmetric`) it is ~30 µs, and the circle loop ran ×1.2
-faster at batch 4096. Before that change the loop's time per control step and device grew as ~30–90 µs + 0.34–0.37 µs per rollout
-from batch 1024 to 16384: compute, not the per-thunk cost, sets the rate at these batches.
+faster at batch 4096. Before that change the loop's time per control step and device grew as ~30–90 µs +
+0.34–0.37 µs per rollout from batch 1024 to 16384: compute, not the per-thunk cost, sets the rate at these batches.
 
 Arithmetic (:func:`circle_work`, :mod:`jaxtrack.bench_work`; printed after the table): one circle control step of
 one rollout is ~35,300 elementwise arithmetic operations (3,800 of them divides) and ~380 transcendentals, counted
