@@ -73,14 +73,20 @@ def symmetric_layers(params: TVNNParams):
     units with the mirrored and negated kernels [A, PA, −A, −PA] and the bias d in each (P permutes the rows: feature
     i of Px is feature P(i) of x), and the output weights ¼ s [o, o, −o, −o] (s: output scale, o: output weights).
     The output bias and the output mean cancel in the signed sum, exactly."""
+    scaled, offset, output = _folded_layers(params)
+    mirrored = scaled[np.asarray(_MIRROR)]  # a NumPy index: the leaves may be NumPy constants (jaxtrack sweep)
+    kernel = jnp.concatenate([scaled, mirrored, -scaled, -mirrored], axis=1)
+    return kernel, jnp.tile(offset, 4), jnp.concatenate([output, output, -output, -output])
+
+
+def _folded_layers(params: TVNNParams):
+    """(A (5, 15), d (15,), ¼ s o (15,)): the hidden layer with the standardisation folded in and the output
+    weights of one of the four evaluations (:func:`symmetric_layers`)."""
     layers = params.network["params"]
     weights, biases = layers["hidden"]["kernel"], layers["hidden"]["bias"]
     scaled = weights / params.input_scale[:, None]
     offset = biases - (params.input_mean / params.input_scale) @ weights
-    mirrored = scaled[np.asarray(_MIRROR)]  # a NumPy index: the leaves may be NumPy constants (jaxtrack sweep)
-    kernel = jnp.concatenate([scaled, mirrored, -scaled, -mirrored], axis=1)
-    output = 0.25 * params.output_scale * layers["output"]["kernel"][:, 0]
-    return kernel, jnp.tile(offset, 4), jnp.concatenate([output, output, -output, -output])
+    return scaled, offset, 0.25 * params.output_scale * layers["output"]["kernel"][:, 0]
 
 
 @jax.custom_jvp
@@ -115,15 +121,11 @@ def apply_symmetric(params: TVNNParams, features):
 
 def _symmetric_elementwise(params: TVNNParams, features):
     """:func:`apply_symmetric`'s value, unit by unit (its docstring); features (..., 5) -> (...)."""
-    layers = params.network["params"]
-    weights, biases = layers["hidden"]["kernel"], layers["hidden"]["bias"]
-    scaled = weights / params.input_scale[:, None]
-    offset = biases - (params.input_mean / params.input_scale) @ weights
-    output = 0.25 * params.output_scale * layers["output"]["kernel"][:, 0]
-    inputs = [features[..., i] for i in range(weights.shape[0])]
+    scaled, offset, output = _folded_layers(params)
+    inputs = [features[..., i] for i in range(scaled.shape[0])]
     mirrored = [inputs[i] for i in _MIRROR]
     total = None
-    for k in range(weights.shape[1]):
+    for k in range(scaled.shape[1]):
         u = functools.reduce(jnp.add, [scaled[i, k] * inputs[i] for i in range(len(inputs))])
         w = functools.reduce(jnp.add, [scaled[i, k] * mirrored[i] for i in range(len(inputs))])
         d = offset[k]

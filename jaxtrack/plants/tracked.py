@@ -510,7 +510,7 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
     # The commanded torque within the current limit, once per sub-step: clip(τ, clip(lower, ±τ_max),
     # clip(upper, ±τ_max)) of :func:`motor_force` is then min(max(τ_c, min(lower, τ_max)), max(upper, −τ_max)),
     # bitwise (min and max are exact and lower < upper), two operations per iteration instead of four; with the
-    # on-line test below and |λ| taken once, 124 -> 113 counted operations per iteration, the circle loop x1.03
+    # on-line test below and |λ| clipped by a min, 124 -> 113 counted operations per iteration, the circle loop x1.03
     # (two pairs of 16 in-process rounds alternating with the code before, batch 4096, 2026-12-25; bitwise the same
     # states).
     limited_torque = jnp.clip(torque, -limit, limit)
@@ -527,12 +527,11 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         return bounded, (bounded == upper_line) | (bounded == lower_line)
 
     def traction(speed, inverse):
-        """(F_dr [N], |λ| before its clip, f'(|a|)) at v⁺ [m/s], given inverse = 1/max(|v⁺|, m) [s/m]."""
+        """(F_dr [N], λ before its clip, f'(|a|)) at v⁺ [m/s], given inverse = 1/max(|v⁺|, m) [s/m]."""
         ratio = (speed - ground_speed) * inverse
-        ratio_abs = jnp.abs(ratio)
         # |clip(λ, ±1) L/K| = min(|λ|, 1) L/K bitwise (L/K > 0), and λ's sign is a's
-        fraction, fraction_slope = shear_fraction_and_slope_positive(jnp.minimum(ratio_abs, 1.0) * slip_scale)
-        return traction_bound * jnp.where(ratio >= 0, fraction, -fraction), ratio_abs, fraction_slope
+        fraction, fraction_slope = shear_fraction_and_slope_positive(jnp.minimum(jnp.abs(ratio), 1.0) * slip_scale)
+        return traction_bound * jnp.where(ratio >= 0, fraction, -fraction), ratio, fraction_slope
 
     def value_without_traction(speed):
         """r(v⁺) − F_dr(v⁺) [N]: the residual where the slip, and so the traction, is zero (v⁺ = v_g)."""
@@ -548,11 +547,10 @@ def _crawler_problem(params: TrackedParams, crawler_speed, ground_speed, torque,
         speed_abs = jnp.abs(speed)
         denominator = jnp.maximum(speed_abs, ground_floor)
         inverse = 1.0 / denominator
-        force, ratio_abs, fraction_slope = traction(speed, inverse)
+        force, ratio, fraction_slope = traction(speed, inverse)
         # dλ/dv⁺ inside the clip: (1 − λ dD/dv⁺)/D, dD/dv⁺ = sign(v⁺) where the denominator D is |v⁺|.
         d_denominator = jnp.where(speed_abs >= ground_floor, jnp.sign(speed), 0.0)
-        ratio = (speed - ground_speed) * inverse
-        d_slip = jnp.where(ratio_abs < 1.0, (1.0 - ratio * d_denominator) * inverse, 0.0)
+        d_slip = jnp.where(jnp.abs(ratio) < 1.0, (1.0 - ratio * d_denominator) * inverse, 0.0)
         d_force = (traction_bound * slip_scale) * fraction_slope * d_slip
         bounded, on_line = motor_torque(speed)
         value = mass_rate * (speed - crawler_speed) - bounded * inverse_radius + force
