@@ -145,19 +145,48 @@ class ClosedLoop:
         # (scan outputs) and taking their mean cost a dynamic-update-slice per output leaf and sub-step and a
         # reduction per leaf (library calls on XLA:CPU); the circle loop ran ~3 % faster with the sum (nine
         # in-process alternating rounds, batch 4096, 2026-12-24; the sums round differently from the mean's).
+        # The sub-steps carry the plant state as scalars (split_short_leaves): a (3,) leaf under vmap is a (B, 3)
+        # array, and its cotangent in the backward pass is assembled from the step's per-component terms into one
+        # XLA:CPU kernel that runs along the 3-long minor axis in scalar code (466 operations per element for the
+        # tracked body velocity, a third of the circle gradient's time at batch 2048 on one device). Carried as
+        # (B,) scalars, every cotangent is a kernel along the batch. Measured in-process on the 2-core VM,
+        # 2026-12-25: the circle's gradient at batch 4096 (100 control steps) 0.42-0.50 s against 0.87-1.04 s, its
+        # forward unchanged at 4096 (bitwise the same states) and ~3 % slower at batch 64, where the carry's extra
+        # buffers cost thunks; the gradient's sums round differently. The output sums are cheap to differentiate
+        # and stay arrays (splitting them too cost the batch-64 forward another ~4 %, the gradient nothing).
         def substep(carry, _):
-            plant_state, total = carry
-            plant_state, output = self.plant.step(params.plant, plant_state, control, dt)
-            return (plant_state, jax.tree.map(lambda t, o: t + o.astype(t.dtype), total, output)), None
+            plant_parts, total = carry
+            plant_state, output = self.plant.step(params.plant, join_short_leaves(plant_parts, plant_def), control, dt)
+            total = jax.tree.map(lambda t, o: t + o.astype(t.dtype), total, output)
+            return (split_short_leaves(plant_state)[0], total), None
 
         # The sums start from zeros shaped like the output before the first step (the loop state's plant output has
         # that structure, so the averaged output must have it too).
         zeros = jax.tree.map(jnp.zeros_like, self.plant.zero_output(params.plant, state.plant))
-        (plant_state, total), _ = jax.lax.scan(substep, (state.plant, zeros), None, length=self.substeps)
+        plant_parts, plant_def = split_short_leaves(state.plant)
+        (plant_parts, total), _ = jax.lax.scan(substep, (plant_parts, zeros), None, length=self.substeps)
+        plant_state = join_short_leaves(plant_parts, plant_def)
         output = jax.tree.map(lambda x: x / self.substeps, total)
         record = Record(time, state.plant, measurement, control, output, info)
         new_state = LoopState(plant_state, sensor_state, controller_state, output, state.tick + 1, state.key)
         return new_state, record
+
+
+SHORT_LEAF_LENGTH = 8  # 1-D leaves up to this length are carried through the sub-steps as scalars
+
+
+def split_short_leaves(tree):
+    """(parts, treedef) of ``tree``: its leaves, each 1-D leaf of at most :data:`SHORT_LEAF_LENGTH` entries as a
+    tuple of its scalars (the sub-step carry of :meth:`ClosedLoop.step`); :func:`join_short_leaves` inverts it."""
+    leaves, treedef = jax.tree.flatten(tree)
+    parts = [tuple(x[i] for i in range(x.shape[0])) if x.ndim == 1 and 0 < x.shape[0] <= SHORT_LEAF_LENGTH else x
+             for x in leaves]
+    return parts, treedef
+
+
+def join_short_leaves(parts, treedef):
+    """The tree of :func:`split_short_leaves`'s ``(parts, treedef)``, each tuple of scalars stacked back."""
+    return jax.tree.unflatten(treedef, [jnp.stack(part) if isinstance(part, tuple) else part for part in parts])
 
 
 def plant_state_dtype(plant_state):
