@@ -209,6 +209,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "experiments/circle.toml), rover (experiments/pdw_task1.toml) or all (default)",
     )
     parser.add_argument("--no-long", action="store_true", help="skip the 20 s rollout's grad/fwd measurement")
+    parser.add_argument(
+        "--long-batch",
+        metavar="N",
+        help=f"batch of the 20 s circle rollout's grad/fwd measurement, in [1, {MAX_BATCH}] (default "
+        f"{LONG_ROLLOUT_BATCH}; its gradient keeps ~1.2 MB per control step and 1,000 rollouts, so 4096 takes "
+        "~8 GB and minutes)",
+    )
     parser.add_argument("--no-numpy", action="store_true", help="skip the NumPy reference")
     parser.add_argument("--no-grad", action="store_true", help="skip the gradient pass")
     parser.add_argument(
@@ -253,6 +260,7 @@ class Settings:
     cpu_vector_width: int | str = AUTO_WIDTH
     numpy_max_batch: int = MAX_BATCH
     grad_max_batch: int = MAX_BATCH
+    long_batch: int = LONG_ROLLOUT_BATCH
 
     def numpy_at(self, batch: int) -> bool:
         """Whether the NumPy reference is timed at ``batch``."""
@@ -294,6 +302,9 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 
     numpy_max_batch = optional_limit("numpy_max_batch", "--numpy-max-batch")
     grad_max_batch = optional_limit("grad_max_batch", "--grad-max-batch")
+    long_batch_value = getattr(args, "long_batch", None)
+    long_batch = LONG_ROLLOUT_BATCH if long_batch_value is None else _parse_int(long_batch_value, "--long-batch", 1,
+                                                                                 MAX_BATCH)
     dtype = getattr(args, "dtype", None) or "float32"
     if dtype not in ("float32", "float64"):
         raise ConfigError(f"--dtype: expected float32 or float64, got {dtype!r}")
@@ -310,6 +321,7 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         cpu_vector_width=_vector_width_option(getattr(args, "cpu_vector_width", AUTO_WIDTH)),
         numpy_max_batch=numpy_max_batch,
         grad_max_batch=grad_max_batch,
+        long_batch=long_batch,
     )
 
 
@@ -1006,7 +1018,7 @@ def run_circle(settings: Settings, log=None, progress=None) -> tuple[list[dict],
     long = {}
     if settings.long and settings.grad:
         steps = int(round(LONG_ROLLOUT_S / built.loop.control_period))
-        batch = LONG_ROLLOUT_BATCH
+        batch = settings.long_batch
         log(f"circle: {LONG_ROLLOUT_S:g} s rollout ({steps} steps), batch {batch}, forward and grad")
         friction = jnp.asarray(draw_friction(batch), dtype)
         keys, devices = _keys(batch)

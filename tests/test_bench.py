@@ -143,6 +143,8 @@ def _args(**kwargs):
         (dict(steps="ten"), "--steps"),
         (dict(numpy_max_batch="0"), "--numpy-max-batch"),
         (dict(grad_max_batch="x"), "--grad-max-batch"),
+        (dict(long_batch="0"), "--long-batch"),
+        (dict(long_batch="64.5"), "--long-batch"),
     ],
 )
 def test_bad_options_raise_config_error(options, option):
@@ -160,6 +162,8 @@ def test_settings_defaults_and_quick():
     assert quick.batches == bench.QUICK_BATCHES and quick.steps == bench.QUICK_STEPS
     explicit = bench.settings_from_args(_args(quick=True, batches="8,2", steps=7, no_grad=True))
     assert explicit.batches == (8, 2) and explicit.steps == 7 and not explicit.grad and explicit.numpy
+    assert defaults.long_batch == bench.LONG_ROLLOUT_BATCH == 64
+    assert bench.settings_from_args(_args(long_batch="4096")).long_batch == 4096
 
 
 def test_cli_bad_option_is_one_line_exit_2(capsys):
