@@ -1337,7 +1337,8 @@ def run_bench(settings: Settings, log=_log, progress=None) -> dict:
         "circle_steps_per_s_4096": {"value": circle_rate, "target": STEPS_TARGET,
                                     "met": None if circle_rate is None else circle_rate >= STEPS_TARGET},
         "circle_grad_over_forward_20s": {"value": long_ratio, "target": GRAD_RATIO_TARGET,
-                                         "met": None if long_ratio is None else long_ratio <= GRAD_RATIO_TARGET},
+                                         "met": None if long_ratio is None else long_ratio <= GRAD_RATIO_TARGET,
+                                         "batch": long_rollout.get("batch")},
     }
     machine = machine_info()
     machine["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -1453,7 +1454,9 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     for name, target in report["targets"].items():
         if target["value"] is not None:
-            print(f"target {name}: {target['value']:,.2f} vs {target['target']:,g}: {'met' if target['met'] else 'NOT met'}")
+            at = f" (batch {target['batch']})" if target.get("batch") else ""
+            print(f"target {name}{at}: {target['value']:,.2f} vs {target['target']:,g}: "
+                  f"{'met' if target['met'] else 'NOT met'}")
     print(f"total {report['total_s']:.0f} s")
     failed = [row for row in report["results"] if row.get("error")]
     for row in failed:

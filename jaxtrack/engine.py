@@ -151,9 +151,10 @@ class ClosedLoop:
         # tracked body velocity, a third of the circle gradient's time at batch 2048 on one device). Carried as
         # (B,) scalars, every cotangent is a kernel along the batch. Measured in-process on the 2-core VM,
         # 2026-12-25: the circle's gradient at batch 4096 (100 control steps) 0.42-0.50 s against 0.87-1.04 s, its
-        # forward unchanged at 4096 (bitwise the same states) and ~3 % slower at batch 64, where the carry's extra
+        # forward unchanged at 4096 (bitwise the same states) and ~4 % slower at batch 64, where the carry's extra
         # buffers cost thunks; the gradient's sums round differently. The output sums are cheap to differentiate
-        # and stay arrays (splitting them too cost the batch-64 forward another ~4 %, the gradient nothing).
+        # and stay arrays (splitting them too, as in the gradient figures above, gave the same gradient and cost
+        # the batch-64 forward another ~3 %). README, Performance, "the sub-steps carry the plant state as scalars".
         def substep(carry, _):
             plant_parts, total = carry
             plant_state, output = self.plant.step(params.plant, join_short_leaves(plant_parts, plant_def), control, dt)
