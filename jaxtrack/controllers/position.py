@@ -274,10 +274,18 @@ class PositionController:
         p = params
         period = p.period
         method = self.observer_method
-        # 1. motor velocities
-        motor_velocity = motor_velocity_step(
-            state.motor_velocity, measurement.encoder_angle, state.previous_angle, p.velocity_filter_cutoff, period
-        )
+        # 1. motor velocities, each crawler's as a scalar, stacked: under vmap a (2,) result is a (B, 2) array, and
+        # the backward pass summed the cotangents of its many readers (the TVNN features, the naive velocity, the
+        # DOB and through them the heading filter) in one XLA:CPU kernel along the 2-long minor axis, in scalar code
+        # (288 operations per element, ~3 % of the circle gradient's thunk time at batch 2048); from scalars the
+        # sum is kernels along the batch. Measured in-process, batch 4096, 100 control steps (2026-12-25): gradient
+        # best of 5-8 rounds ×0.97, ×0.81 and ×0.88, the forward's states bitwise the same. The same treatment of
+        # the DOB, the DFOB and the force PI was no faster and moved the forward's states by rounding (3e-6).
+        motor_velocity = jnp.stack([
+            motor_velocity_step(state.motor_velocity[i], measurement.encoder_angle[i], state.previous_angle[i],
+                                p.velocity_filter_cutoff, period)
+            for i in range(2)
+        ])
         # 2. motor DOBs on the torque applied during the last period
         dob_state, dob_estimate = first_order.disturbance_step(
             state.dob, state.previous_torque, motor_velocity, p.motor_inertia, p.dob_cutoff, period, method
