@@ -213,8 +213,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--long-batch",
         metavar="N",
         help=f"batch of the 20 s circle rollout's grad/fwd measurement, in [1, {MAX_BATCH}] (default "
-        f"{LONG_ROLLOUT_BATCH}; its gradient keeps ~1.2 MB per control step and 1,000 rollouts, so 4096 takes "
-        "~8 GB and minutes)",
+        f"{LONG_ROLLOUT_BATCH}; its gradient keeps ~0.28 MB per control step and 1,000 rollouts, so 4096 takes "
+        "~7.6 GB and minutes)",
     )
     parser.add_argument("--no-numpy", action="store_true", help="skip the NumPy reference")
     parser.add_argument("--no-grad", action="store_true", help="skip the gradient pass")
@@ -296,15 +296,13 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     steps = (QUICK_STEPS if quick else DEFAULT_STEPS) if steps_value is None else _parse_int(
         steps_value, "--steps", 1, MAX_STEPS
     )
-    def optional_limit(name: str, option: str) -> int:
+    def optional_batch(name: str, option: str, default: int = MAX_BATCH) -> int:
         value = getattr(args, name, None)
-        return MAX_BATCH if value is None else _parse_int(value, option, 1, MAX_BATCH)
+        return default if value is None else _parse_int(value, option, 1, MAX_BATCH)
 
-    numpy_max_batch = optional_limit("numpy_max_batch", "--numpy-max-batch")
-    grad_max_batch = optional_limit("grad_max_batch", "--grad-max-batch")
-    long_batch_value = getattr(args, "long_batch", None)
-    long_batch = LONG_ROLLOUT_BATCH if long_batch_value is None else _parse_int(long_batch_value, "--long-batch", 1,
-                                                                                 MAX_BATCH)
+    numpy_max_batch = optional_batch("numpy_max_batch", "--numpy-max-batch")
+    grad_max_batch = optional_batch("grad_max_batch", "--grad-max-batch")
+    long_batch = optional_batch("long_batch", "--long-batch", LONG_ROLLOUT_BATCH)
     dtype = getattr(args, "dtype", None) or "float32"
     if dtype not in ("float32", "float64"):
         raise ConfigError(f"--dtype: expected float32 or float64, got {dtype!r}")

@@ -145,6 +145,7 @@ class ClosedLoop:
         # (scan outputs) and taking their mean cost a dynamic-update-slice per output leaf and sub-step and a
         # reduction per leaf (library calls on XLA:CPU); the circle loop ran ~3 % faster with the sum (nine
         # in-process alternating rounds, batch 4096, 2026-12-24; the sums round differently from the mean's).
+        #
         # The sub-steps carry the plant state as scalars (split_short_leaves): a (3,) leaf under vmap is a (B, 3)
         # array, and its cotangent in the backward pass is assembled from the step's per-component terms into one
         # XLA:CPU kernel that runs along the 3-long minor axis in scalar code (466 operations per element for the
