@@ -30,6 +30,9 @@ of its sub-steps' implicit solves, a few numbers per sub-step whose recomputatio
 backward pass differentiates the residual at the root, ``custom_root``, and needs the root only). Measured
 2026-12-24 on the 2-core AMD EPYC VM, float32: the circle's 20 s gradient at batch 64 took 3.2–3.6 s against
 4.1–4.5 s recomputing everything; the rover loop's gradient at batch 1024 over 10 control steps 3.1 s against 4.6 s.
+A plant can ask for its sub-steps to be checkpointed as well (:func:`checkpoint_substeps`; the tracked vehicle
+does): the control step's recompute in the backward pass then keeps each sub-step's carry and roots only, and the
+sub-step scan's transpose linearises each sub-step again from them.
 
 Compilation: :data:`rollout_jit`, :data:`batch_rollout_jit` (:class:`LoopJit`) and :func:`jit_for_loop` compile
 with the XLA options of the loop they run (:func:`compiler_options`): on a CPU with AVX-512 the plant's preferred
@@ -157,6 +160,12 @@ class ClosedLoop:
         # buffers cost thunks; the gradient's sums round differently. The output sums are cheap to differentiate
         # and stay arrays (splitting them too, as in the gradient figures above, gave the same gradient and cost
         # the batch-64 forward another ~3 %). README, Performance, "the sub-steps carry the plant state as scalars".
+        #
+        # A plant whose ``checkpoint_substeps`` (class attribute) is true has each sub-step checkpointed too
+        # (checkpoint_substeps): when the backward pass re-runs a checkpointed control step, the sub-step scan then
+        # keeps only each sub-step's carry and implicit roots and linearises every sub-step again from them in its
+        # transpose, instead of stacking all of the sub-steps' linearisation points (each stacked array written by
+        # a dynamic-update-slice per sub-step and read back). Forward values are bitwise those without it.
         def substep(carry, _):
             plant_parts, total = carry
             plant_state, output = self.plant.step(params.plant, join_short_leaves(plant_parts, plant_def), control, dt)
@@ -167,12 +176,25 @@ class ClosedLoop:
         # that structure, so the averaged output must have it too).
         zeros = jax.tree.map(jnp.zeros_like, self.plant.zero_output(params.plant, state.plant))
         plant_parts, plant_def = split_short_leaves(state.plant)
+        if checkpoint_substeps(self):
+            substep = jax.checkpoint(substep, policy=REMAT_POLICY, prevent_cse=False)
         (plant_parts, total), _ = jax.lax.scan(substep, (plant_parts, zeros), None, length=self.substeps)
         plant_state = join_short_leaves(plant_parts, plant_def)
         output = jax.tree.map(lambda x: x / self.substeps, total)
         record = Record(time, state.plant, measurement, control, output, info)
         new_state = LoopState(plant_state, sensor_state, controller_state, output, state.tick + 1, state.key)
         return new_state, record
+
+
+def checkpoint_substeps(loop: ClosedLoop) -> bool:
+    """Whether :meth:`ClosedLoop.step` checkpoints each plant sub-step (``jax.checkpoint`` under
+    :data:`REMAT_POLICY`) as well as :func:`rollout` checkpoints the control step: the plant's
+    ``checkpoint_substeps`` class attribute, False where it has none. It changes what reverse mode keeps and
+    recomputes, not the values: forward passes are bitwise the same, derivatives the same to rounding. The plant
+    docstrings give the measurements that chose it. No CSE barrier (``prevent_cse=False``): the checkpoint sits
+    in the sub-step scan, which already keeps XLA from merging the recomputation with the forward pass's
+    (``jax.checkpoint``'s documentation)."""
+    return bool(getattr(loop.plant, "checkpoint_substeps", False))
 
 
 SHORT_LEAF_LENGTH = 8  # 1-D leaves up to this length are carried through the sub-steps as scalars

@@ -5,6 +5,7 @@ mode, and the loop's evaluation order. Float64 (conftest) unless a test says flo
 import dataclasses
 import functools
 import re
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -301,18 +302,67 @@ def closed_loop_directional_derivative(plant_params, tangent):
 
 def test_reverse_mode_keeps_the_implicit_roots_instead_of_rerunning_the_newton_solve(monkeypatch):
     """``engine.REMAT_POLICY`` saves the values tagged ``IMPLICIT_ROOT`` (the crawler Newton's roots) at every
-    checkpointed control step: the reverse-mode program then holds one while loop fewer (the Newton's recompute
-    in the backward pass is gone), and its float64 gradient is the one that recomputes everything, to 1e-12."""
+    checkpointed control step and sub-step: the reverse-mode program then holds two while loops fewer (the
+    Newton's recomputes in the backward pass are gone: the control step's, and the checkpointed sub-step's in the
+    sub-step scan's transpose), and its float64 gradient is the one that recomputes everything, to 1e-12."""
+    assert engine.checkpoint_substeps(make_loop())
     saved = closed_loop_gradient.lower(GRAD_PARAMS.plant)
     monkeypatch.setattr(engine, "REMAT_POLICY", None)  # jax.checkpoint's default: save nothing, recompute all
     recompute_all = jax.jit(jax.grad(lambda p: closed_loop_cost(p)[0])).lower(GRAD_PARAMS.plant)
     loops = [lowered.as_text().count("stablehlo.while") for lowered in (saved, recompute_all)]
-    assert loops[0] == loops[1] - 1, loops
+    assert loops[0] == loops[1] - 2, loops
     gradients = [lowered.compile()(GRAD_PARAMS.plant) for lowered in (saved, recompute_all)]
     for field in ("mass", "friction", "shear_modulus", "contact_length"):
         expected = float(getattr(gradients[1], field))
         assert expected != 0.0, field
         assert float(getattr(gradients[0], field)) == pytest.approx(expected, rel=1e-12), field
+
+
+@dataclasses.dataclass(frozen=True)
+class UncheckpointedSubsteps(tracked.TrackedVehicle):
+    """The tracked plant with its sub-steps not checkpointed (the engine's behaviour before 2026-12-25 14:30)."""
+
+    checkpoint_substeps: ClassVar[bool] = False
+
+
+def test_checkpointed_substeps_keep_fewer_residuals_same_forward_bitwise_same_gradient():
+    """``TrackedVehicle.checkpoint_substeps``: reverse mode through one control step keeps each sub-step's carry
+    and implicit roots instead of every linearisation point of the sub-steps (89 numbers against 1,254 for this
+    loop, measured), the forward pass is bitwise the same (the sub-step checkpoint changes what reverse mode keeps,
+    not what is computed), and the float64 closed-loop gradient is the same to 1e-12."""
+    assert engine.checkpoint_substeps(make_loop()) and not engine.checkpoint_substeps(
+        make_loop(plant=UncheckpointedSubsteps()))
+    params = GRAD_PARAMS
+    kept = []
+    for plant in (tracked.TrackedVehicle(), UncheckpointedSubsteps()):
+        loop = make_loop(plant=plant)
+        state = loop.init(params, tracked.rest_state(dtype=F64), GRAD_KEY)
+        state = jax.lax.scan(lambda s, _, loop=loop: (loop.step(params, s)[0], None), state, None, length=50)[0]
+        _, step_vjp = jax.vjp(lambda s, loop=loop: loop.step(params, s)[0], state)
+        kept.append(sum(leaf.size for leaf in jax.tree.leaves(step_vjp)))
+    assert kept[0] * 5 < kept[1], kept
+    plain_loop = make_loop(plant=UncheckpointedSubsteps())
+    for remat in (True, False):
+        checkpointed = engine.rollout_jit(make_loop(), params, tracked.rest_state(dtype=F64), GRAD_KEY, 60, remat=remat)
+        plain = engine.rollout_jit(plain_loop, params, tracked.rest_state(dtype=F64), GRAD_KEY, 60, remat=remat)
+        for a, b in zip(jax.tree.leaves(checkpointed), jax.tree.leaves(plain)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    def plain_cost(plant_params):
+        final, _ = engine.rollout(plain_loop, params._replace(plant=plant_params), tracked.rest_state(dtype=F64),
+                                  GRAD_KEY, GRAD_STEPS)
+        return jnp.sum(final.plant.pose[:2] ** 2) + jnp.sum(final.plant.crawler_speed ** 2)
+
+    def checkpointed_cost(plant_params):
+        final, _ = engine.rollout(make_loop(), params._replace(plant=plant_params), tracked.rest_state(dtype=F64),
+                                  GRAD_KEY, GRAD_STEPS)
+        return jnp.sum(final.plant.pose[:2] ** 2) + jnp.sum(final.plant.crawler_speed ** 2)
+
+    expected = jax.jit(jax.grad(plain_cost))(params.plant)
+    got = jax.jit(jax.grad(checkpointed_cost))(params.plant)
+    for field in ("mass", "friction", "shear_modulus", "contact_length"):
+        assert float(getattr(expected, field)) != 0.0, field
+        assert float(getattr(got, field)) == pytest.approx(float(getattr(expected, field)), rel=1e-12), field
 
 
 def test_closed_loop_gradient_matches_central_differences():

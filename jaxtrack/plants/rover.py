@@ -1171,9 +1171,15 @@ class RoverVehicle:
     wheel model of that day; the states move by float rounding (sum order), ≤ 4e-7. The tracked loops keep
     YNNPACK's fusions (without them ×1.03, quartiles 0.97–1.06 on the circle at batch 4096: not worth a
     difference). Every loop, this one included, also compiles with :data:`jaxtrack.engine.CPU_COMPILE_OPTIONS`.
+
+    ``checkpoint_substeps`` (class attribute; :func:`jaxtrack.engine.checkpoint_substeps`): False. Checkpointing
+    the rover's sub-steps inside the checkpointed control step made its gradient slower, the wheel model being
+    costly to linearise again: ×0.92 (quartiles 0.87–0.97; batch 1024, 10 control steps, two host devices, 5
+    in-process alternating rounds, 2026-12-25, the project's Zen 5 VM), for XLA temporaries of 51 MB against 66.
     """
 
     preferred_cpu_vector_width: ClassVar[int] = 0
+    checkpoint_substeps: ClassVar[bool] = False
     cpu_compile_options: ClassVar[tuple] = (("xla_cpu_experimental_ynn_fusion_type", ""),)
 
     def step(self, params: RoverParams, state: RoverState, control: RoverControl, dt):

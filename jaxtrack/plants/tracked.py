@@ -861,10 +861,22 @@ class TrackedVehicle:
     AVX-512), float32, batch 4096, two host devices, 100 control steps, ``jaxtrack bench --batches 4096 --no-long
     --no-grad --cpu-vector-width 512|0``: the circle loop 3.17–3.27 M against 2.16–2.21 M control steps/s, the
     crawler loop 4.82 M against 3.01 M; the circle's gradient 356k against 331k steps/s.
+
+    ``checkpoint_substeps`` (class attribute; :func:`jaxtrack.engine.checkpoint_substeps`): True, each sub-step
+    is checkpointed inside the checkpointed control step, so that the backward pass does not stack every
+    linearisation point of the six sub-steps (the crawler solves, the skid quadrature, the body update) but
+    keeps each sub-step's carry and crawler roots and linearises it again. Reverse mode through one step of the
+    crawler-velocity loop keeps 89 numbers instead of 1,254 (``tests/test_engine.py``). Measured 2026-12-25 on
+    the project's Zen 5 VM (float32, two host devices, in-process rounds alternating with the plant without it,
+    in a slow phase of the VM): the circle's gradient at batch 4096 over 100 control steps ×1.20–1.28 (medians of
+    8 rounds; quartiles 1.19–1.22 in one run), the crawler loop's ×1.30 (1.21–1.38), the circle's 20 s-style
+    gradient row (``bench.kept_value_and_grad``) at batch 4096 over 1,000 steps ×1.11 (1.01–1.22, 5 rounds) and at
+    batch 64 over 6,667 steps ×1.055 (0.99–1.08); the forward pass bitwise the same, XLA's temporaries 7 % smaller.
     """
 
     lateral_quadrature_nodes: int = LATERAL_QUADRATURE_NODES
     preferred_cpu_vector_width: ClassVar[int] = 512
+    checkpoint_substeps: ClassVar[bool] = True
 
     def step(self, params: TrackedParams, state: TrackedState, control, dt):
         """:func:`step`; ``control`` is (2,) [N m] sprocket torques."""
