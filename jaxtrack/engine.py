@@ -237,11 +237,19 @@ def rollout(loop: ClosedLoop, params: LoopParams, plant_state, key, num_steps: i
     step = loop.step
     if remat:
         step = jax.checkpoint(step, policy=REMAT_POLICY)
+    initial = loop.init(params, plant_state, key)
+    # The tick key base never changes (tick keys are fold_in(key, tick)), so the scan closes over it instead of
+    # carrying it: as a carry, reverse mode saved it at every checkpointed step (a (T, B, 2) stack) and the
+    # backward pass's noise draws read it back through a dynamic slice, a kernel ~4x slower than the forward
+    # pass's same draws (circle gradient profile, batch 2048, 2026-12-25). Values are bitwise the same.
+    tick_key_base = initial.key
 
-    def body(state, _):
-        return step(params, state)
+    def body(carry, _):
+        state, record = step(params, carry._replace(key=tick_key_base))
+        return state._replace(key=None), record
 
-    return jax.lax.scan(body, loop.init(params, plant_state, key), None, length=num_steps)
+    final, records = jax.lax.scan(body, initial._replace(key=None), None, length=num_steps)
+    return final._replace(key=tick_key_base), records
 
 
 # --------------------------------------------------------------------------------------------------------------

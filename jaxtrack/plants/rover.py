@@ -1173,9 +1173,11 @@ class RoverVehicle:
     difference). Every loop, this one included, also compiles with :data:`jaxtrack.engine.CPU_COMPILE_OPTIONS`.
 
     ``checkpoint_substeps`` (class attribute; :func:`jaxtrack.engine.checkpoint_substeps`): False. Checkpointing
-    the rover's sub-steps inside the checkpointed control step made its gradient slower, the wheel model being
-    costly to linearise again: ×0.92 (quartiles 0.87–0.97; batch 1024, 10 control steps, two host devices, 5
-    in-process alternating rounds, 2026-12-25, the project's Zen 5 VM), for XLA temporaries of 51 MB against 66.
+    the rover's sub-steps inside the checkpointed control step did not make its gradient faster, the wheel model
+    being costly to linearise again (2026-12-25, the project's Zen 5 VM, two host devices, 10 control steps,
+    in-process rounds alternating): at batch 1024 ×0.92 (quartiles 0.87–0.97, 5 rounds) and ×1.006 (0.93–1.11, 9
+    rounds), at batch 4096 ×0.956 (0.93–0.98, 5 rounds); XLA's temporaries would be 23 % smaller (203 MB against
+    264 at 4096) and the gradient's compile ~15 s shorter.
     """
 
     preferred_cpu_vector_width: ClassVar[int] = 0
