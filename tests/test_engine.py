@@ -348,18 +348,13 @@ def test_checkpointed_substeps_keep_fewer_residuals_same_forward_bitwise_same_gr
         for a, b in zip(jax.tree.leaves(checkpointed), jax.tree.leaves(plain)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
-    def plain_cost(plant_params):
-        final, _ = engine.rollout(plain_loop, params._replace(plant=plant_params), tracked.rest_state(dtype=F64),
+    def final_cost(loop, plant_params):
+        final, _ = engine.rollout(loop, params._replace(plant=plant_params), tracked.rest_state(dtype=F64),
                                   GRAD_KEY, GRAD_STEPS)
         return jnp.sum(final.plant.pose[:2] ** 2) + jnp.sum(final.plant.crawler_speed ** 2)
 
-    def checkpointed_cost(plant_params):
-        final, _ = engine.rollout(make_loop(), params._replace(plant=plant_params), tracked.rest_state(dtype=F64),
-                                  GRAD_KEY, GRAD_STEPS)
-        return jnp.sum(final.plant.pose[:2] ** 2) + jnp.sum(final.plant.crawler_speed ** 2)
-
-    expected = jax.jit(jax.grad(plain_cost))(params.plant)
-    got = jax.jit(jax.grad(checkpointed_cost))(params.plant)
+    expected = jax.jit(jax.grad(functools.partial(final_cost, plain_loop)))(params.plant)
+    got = jax.jit(jax.grad(functools.partial(final_cost, make_loop())))(params.plant)
     for field in ("mass", "friction", "shear_modulus", "contact_length"):
         assert float(getattr(expected, field)) != 0.0, field
         assert float(getattr(got, field)) == pytest.approx(float(getattr(expected, field)), rel=1e-12), field
