@@ -161,11 +161,7 @@ class ClosedLoop:
         # and stay arrays (splitting them too, as in the gradient figures above, gave the same gradient and cost
         # the batch-64 forward another ~3 %). README, Performance, "the sub-steps carry the plant state as scalars".
         #
-        # A plant whose ``checkpoint_substeps`` (class attribute) is true has each sub-step checkpointed too
-        # (checkpoint_substeps): when the backward pass re-runs a checkpointed control step, the sub-step scan then
-        # keeps only each sub-step's carry and implicit roots and linearises every sub-step again from them in its
-        # transpose, instead of stacking all of the sub-steps' linearisation points (each stacked array written by
-        # a dynamic-update-slice per sub-step and read back). Forward values are bitwise those without it.
+        # Each sub-step is checkpointed too where the plant asks for it (checkpoint_substeps, which says why).
         def substep(carry, _):
             plant_parts, total = carry
             plant_state, output = self.plant.step(params.plant, join_short_leaves(plant_parts, plant_def), control, dt)
@@ -189,7 +185,10 @@ class ClosedLoop:
 def checkpoint_substeps(loop: ClosedLoop) -> bool:
     """Whether :meth:`ClosedLoop.step` checkpoints each plant sub-step (``jax.checkpoint`` under
     :data:`REMAT_POLICY`) as well as :func:`rollout` checkpoints the control step: the plant's
-    ``checkpoint_substeps`` class attribute, False where it has none. It changes what reverse mode keeps and
+    ``checkpoint_substeps`` class attribute, False where it has none. When the backward pass re-runs a
+    checkpointed control step, the sub-step scan then keeps each sub-step's carry and implicit roots and linearises
+    every sub-step again from them in its transpose, instead of stacking all of the sub-steps' linearisation points
+    (one dynamic-update-slice per stacked array and sub-step, read back). It changes what reverse mode keeps and
     recomputes, not the values: forward passes are bitwise the same, derivatives the same to rounding. The plant
     docstrings give the measurements that chose it. No CSE barrier (``prevent_cse=False``): the checkpoint sits
     in the sub-step scan, which already keeps XLA from merging the recomputation with the forward pass's
